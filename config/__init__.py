@@ -1,0 +1,1 @@
+"""The YAML configurations saypick ships; read them with orchestrator.config."""

@@ -1,0 +1,1 @@
+"""saypick\x27s engine: state machine, plugin manager, configuration, event bus and CLI."""

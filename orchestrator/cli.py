@@ -1,0 +1,330 @@
+"""The `saypick` command line.
+
+Exit status of `run`: 0 every instruction was carried out, 1 some were not (the report
+says why), 2 bad input (config, scenario, plugin), 3 aborted, 4 fault.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+from orchestrator.errors import SaypickError
+
+EXIT_OK, EXIT_INCOMPLETE, EXIT_INPUT, EXIT_ABORTED, EXIT_FAULT = 0, 1, 2, 3, 4
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if getattr(args, "verbose", False) else logging.WARNING,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
+    try:
+        return int(args.func(args))
+    except SaypickError as exc:
+        print(f"saypick: error: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    except KeyboardInterrupt:
+        return EXIT_ABORTED
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="saypick", description="Pick objects out of boxes from spoken instructions."
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser("run", help="run instructions and exit")
+    run.add_argument("--config", help="YAML configuration (default: the shipped default.yaml)")
+    run.add_argument("--scenario", help="scenario file (format 1) to build in the simulator")
+    run.add_argument(
+        "--say",
+        action="append",
+        default=[],
+        metavar="TEXT",
+        help="an instruction (repeatable); without it, the scenario's instructions",
+    )
+    run.add_argument(
+        "--answer",
+        action="append",
+        default=[],
+        metavar="TEXT",
+        help="the operator's reply if the robot asks (repeatable, used in order)",
+    )
+    run.add_argument("--report", metavar="FILE", help="write a JSON report of outcomes and objects")
+    run.add_argument("--no-bus", action="store_true", help="do not open the zenoh session")
+    run.add_argument("--quiet", action="store_true", help="do not print transitions")
+    run.set_defaults(func=cmd_run)
+
+    serve = sub.add_parser("serve", help="keep running, taking instructions from the bus")
+    serve.add_argument("--config")
+    serve.add_argument("--scenario")
+    serve.add_argument("--quiet", action="store_true")
+    serve.set_defaults(func=cmd_serve)
+
+    observe = sub.add_parser("observe", help="print state transitions live from the bus")
+    observe.add_argument("--config", help="configuration whose bus section to connect to")
+    observe.add_argument("--robot", help="only this robot id (default: all robots)")
+    observe.add_argument("--json", action="store_true", help="one payload per line, as sent")
+    observe.add_argument("--count", type=int, help="exit after this many transitions")
+    observe.add_argument("--timeout", type=float, help="exit after this many seconds")
+    observe.set_defaults(func=cmd_observe)
+
+    say = sub.add_parser("say", help="send an instruction (or 'stop') to a serving robot")
+    say.add_argument("text", nargs="?", help="the instruction")
+    say.add_argument("--abort", action="store_true", help="send an abort request")
+    say.add_argument("--config")
+    say.add_argument("--robot", help="robot id (default: the config's robot_id)")
+    say.set_defaults(func=cmd_say)
+
+    plugins = sub.add_parser("plugins", help="list installed plugins")
+    plugins.add_argument("--json", action="store_true")
+    plugins.set_defaults(func=cmd_plugins)
+
+    graph = sub.add_parser("graph", help="print the state machine as mermaid text")
+    graph.add_argument(
+        "--output", metavar="FILE.png|FILE.svg", help="also draw it with graphviz, where installed"
+    )
+    graph.add_argument("--json", action="store_true", help="the structure as JSON, with checksum")
+    graph.set_defaults(func=cmd_graph)
+
+    validate = sub.add_parser("validate", help="check scenario files (format 1)")
+    validate.add_argument("files", nargs="+")
+    validate.set_defaults(func=cmd_validate)
+    return parser
+
+
+def _load(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+    from orchestrator.config import load_config
+    from orchestrator.scenario import load_scenario
+
+    config = load_config(args.config)
+    scenario = load_scenario(args.scenario) if getattr(args, "scenario", None) else None
+    return config, scenario
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from orchestrator.app import Runner, print_transition, scenario_instructions, write_report
+    from orchestrator.context import Inbox, Instruction
+    from orchestrator.types import Utterance
+
+    config, scenario = _load(args)
+    if args.say:
+        answers = [Utterance(a) for a in args.answer]
+        items = [Instruction(Utterance(text), answers) for text in args.say]
+    elif scenario is not None:
+        items = scenario_instructions(scenario)
+    else:
+        raise SaypickError("nothing to do: give --say TEXT, or --scenario FILE with instructions")
+    runner = Runner(config, Inbox(items), use_bus=False if args.no_bus else None)
+    try:
+        if not args.quiet:
+            runner.events.listeners.append(print_transition())
+        if scenario is not None:
+            runner.load_scenario(scenario)
+        _stop_on_sigint(runner)
+        final = runner.run()
+        report = runner.report()
+    finally:
+        runner.close()
+    if args.report:
+        write_report(args.report, report)
+    if not args.quiet:
+        print_summary(report)
+    if final == "fault":
+        return EXIT_FAULT
+    if final == "aborted":
+        return EXIT_ABORTED
+    placed = all(i["outcome"] == "placed" for i in report["instructions"])
+    return EXIT_OK if placed else EXIT_INCOMPLETE
+
+
+def print_summary(report: dict) -> None:
+    print("\nresults:")
+    for i, entry in enumerate(report["instructions"], start=1):
+        verdict = entry["outcome"]
+        if entry["outcome"] == "placed":
+            moved, box = entry["moved_object"], entry["moved_object_box"]
+            sent = entry["destination"]
+            ok = box == sent and moved is not None
+            verdict = (
+                f"placed {moved} -> rests in {box} (sent to {sent}): {'OK' if ok else 'WRONG'}"
+            )
+            if entry["expected_target"] is not None:
+                right = moved == entry["expected_target"] and sent == entry["expected_destination"]
+                verdict += f"; the file asked for {entry['expected_target']} -> "
+                verdict += f"{entry['expected_destination']}: {'match' if right else 'MISMATCH'}"
+        elif entry["reason"]:
+            verdict += f" ({entry['reason']})"
+        print(f"  {i}. {entry['text']!r}: {verdict}")
+
+
+def _stop_on_sigint(runner) -> None:  # type: ignore[no-untyped-def]
+    if threading.current_thread() is not threading.main_thread():
+        return
+
+    def handler(signum, frame):  # type: ignore[no-untyped-def]
+        runner.machine.request_abort("interrupted (Ctrl-C)")
+
+    signal.signal(signal.SIGINT, handler)
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    from orchestrator.app import Runner, print_transition
+    from orchestrator.context import Inbox
+
+    config, scenario = _load(args)
+    runner = Runner(config, Inbox(keep_open=True), use_bus=True)
+    try:
+        runner.serve_answers()
+        if not args.quiet:
+            runner.events.listeners.append(print_transition())
+        if scenario is not None:
+            runner.load_scenario(scenario)
+        print(
+            f"saypick: serving robot '{config.robot_id}'; send instructions with `saypick say`",
+            file=sys.stderr,
+            flush=True,
+        )
+
+        def handler(signum, frame):  # type: ignore[no-untyped-def]
+            runner.ctx.inbox.keep_open = False
+            runner.machine.request_abort("shutting down")
+
+        signal.signal(signal.SIGINT, handler)
+        signal.signal(signal.SIGTERM, handler)
+        final = runner.run()
+    finally:
+        runner.close()
+    return EXIT_FAULT if final == "fault" else EXIT_OK
+
+
+def _bus_config(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+    from orchestrator.bus import BusConfig
+    from orchestrator.config import load_config
+
+    config = load_config(args.config)
+    return config, BusConfig.from_dict(config.bus, where=f"{config.source}: bus").as_client()
+
+
+def cmd_observe(args: argparse.Namespace) -> int:
+    from orchestrator.bus import observe
+
+    _, bus_config = _bus_config(args)
+    return observe(
+        bus_config,
+        robot=args.robot,
+        as_json=args.json,
+        max_events=args.count,
+        timeout_s=args.timeout,
+    )
+
+
+def cmd_say(args: argparse.Namespace) -> int:
+    from orchestrator.bus import send_instruction
+
+    if not args.text and not args.abort:
+        raise SaypickError("say what? give the instruction text, or --abort")
+    config, bus_config = _bus_config(args)
+    send_instruction(bus_config, args.robot or config.robot_id, text=args.text, abort=args.abort)
+    return EXIT_OK
+
+
+def cmd_plugins(args: argparse.Namespace) -> int:
+    from orchestrator.registry import PluginRegistry
+
+    registry = PluginRegistry.discover()
+    rows = registry.all()
+    if args.json:
+        print(
+            json.dumps(
+                {
+                    "plugins": [
+                        {
+                            "name": p.name,
+                            "kind": p.kind,
+                            "version": p.version,
+                            "origin": p.origin,
+                            "hooks": list(p.hooks),
+                        }
+                        for p in rows
+                    ],
+                    "broken": registry.broken,
+                },
+                indent=2,
+            )
+        )
+        return EXIT_OK
+    width = max([len(p.name) for p in rows] + [len(n) for n in registry.broken] + [4])
+    print(f"{'kind':<9} {'name':<{width}} {'version':<9} origin")
+    for p in rows:
+        print(f"{p.kind:<9} {p.name:<{width}} {p.version:<9} {p.origin}")
+    for name, why in registry.broken.items():
+        print(f"BROKEN    {name:<{width}} {'-':<9} {why}")
+    return EXIT_OK
+
+
+def cmd_graph(args: argparse.Namespace) -> int:
+    from orchestrator.machine import mermaid, structure
+
+    if args.json:
+        print(json.dumps(structure(), indent=2))
+    else:
+        print(mermaid(), end="")
+    if args.output:
+        dot = shutil.which("dot")
+        if dot is None:
+            print(
+                "saypick: graphviz's `dot` is not installed; printed mermaid text only",
+                file=sys.stderr,
+            )
+            return EXIT_OK
+        fmt = Path(args.output).suffix.lstrip(".") or "png"
+        subprocess.run([dot, f"-T{fmt}", "-o", args.output], input=to_dot(), text=True, check=True)
+        print(f"saypick: wrote {args.output}", file=sys.stderr)
+    return EXIT_OK
+
+
+def to_dot() -> str:
+    from orchestrator.machine import INITIAL, TERMINAL, transitions_table
+
+    lines = ["digraph saypick {", "  rankdir=LR;", f'  "{INITIAL}" [style=bold];']
+    lines += [f'  "{name}" [shape=doublecircle];' for name in TERMINAL]
+    for row in transitions_table():
+        side_exit = row["trigger"] in ("abort", "fail")
+        style = " color=gray60 fontcolor=gray50 style=dashed" if side_exit else ""
+        lines.append(
+            f'  "{row["source"]}" -> "{row["dest"]}" [label="{row["trigger"]}"{style}];'
+        )
+    return "\n".join(lines + ["}"]) + "\n"
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    from orchestrator.scenario import load_scenario
+
+    bad = 0
+    for path in args.files:
+        try:
+            scenario = load_scenario(path)
+            print(
+                f"{path}: ok ({len(scenario.objects)} objects, "
+                f"{len(scenario.instructions)} instructions)"
+            )
+        except SaypickError as exc:
+            print(f"saypick: error: {exc}", file=sys.stderr)
+            bad += 1
+    return EXIT_INPUT if bad else EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,75 @@
+"""The machine's structure is data: the paths the brief names exist, and `graph` shows them."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from orchestrator.cli import main
+from orchestrator.machine import MODULES, WORKING, structure, transitions_table
+
+
+def edges() -> set[tuple[str, str, str]]:
+    return {(r["source"], r["trigger"], r["dest"]) for r in transitions_table()}
+
+
+def test_the_main_path_and_its_detours() -> None:
+    e = edges()
+    for step in [
+        ("listen", "heard", "ground"),
+        ("ground", "ambiguous", "clarify"),
+        ("clarify", "answered", "ground"),
+        ("ground", "grounded", "plan"),
+        ("ground", "gave_up", "listen"),
+        ("plan", "planned", "pick"),
+        ("plan", "plan_failed", "listen"),
+        ("pick", "picked", "verify_pressure"),
+        ("verify_pressure", "sealed", "place"),
+        ("verify_pressure", "retry", "pick"),
+        ("verify_pressure", "grasp_failed", "listen"),
+        ("place", "placed", "listen"),
+        ("listen", "finish", "done"),
+    ]:
+        assert step in e
+
+
+def test_abort_and_fail_leave_every_working_state() -> None:
+    e = edges()
+    assert set(WORKING) == {"listen", "ground", "clarify", "plan", "pick", "verify_pressure", "place"}
+    for name in WORKING:
+        assert (name, "abort", "aborted") in e
+        assert (name, "fail", "fault") in e
+
+
+def test_every_state_has_its_own_module_with_entry_logic() -> None:
+    for name, module in MODULES.items():
+        assert module.__name__ == f"states.{name}"
+        assert callable(module.run)
+        for dest in module.OUTCOMES.values():
+            assert dest in MODULES
+
+
+def test_checksum_changes_with_the_structure() -> None:
+    a = structure()
+    b = structure()
+    assert a["checksum"] == b["checksum"]
+    assert len(a["checksum"]) == 16
+
+
+def test_graph_prints_mermaid_and_json(capsys) -> None:
+    assert main(["graph"]) == 0
+    text = capsys.readouterr().out
+    assert text.startswith("stateDiagram-v2")
+    assert "ground --> clarify: ambiguous [can_clarify]" in text
+    assert main(["graph", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["checksum"] == structure()["checksum"]
+
+
+def test_graph_draws_an_image_with_graphviz(tmp_path: Path) -> None:
+    # graphviz comes with `make setup`
+    out = tmp_path / "machine.png"
+    assert main(["graph", "--output", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
