@@ -34,6 +34,7 @@ import sys
 import threading
 import time
 import weakref
+from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any, TextIO
@@ -53,6 +54,7 @@ JSON = "application/json"
 CHANNELS = ("state", "dialogue", "perception", "instruction", "machine", "alive")
 CONNECT_RETRY_MS = 100  # observers started first reconnect this often until the robot is up
 ACK_TIMEOUT_S = 3.0  # how long close() waits for observers to catch up, after the linger
+FETCH_TIMEOUT_S = 2.0  # a history query to a robot gives up after this
 SIDE_CACHE = 100  # dialogue and perception samples kept for late subscribers
 
 __all__ = [
@@ -321,9 +323,17 @@ def _close_forgotten() -> None:
 
 
 def _sample_parts(sample: zenoh.Sample) -> tuple[bytes, str, str, str | None, bool]:
-    """Copy out what we need while still in the zenoh callback."""
-    info = sample.source_info
-    source = str(info.source_id.zid) if info is not None else None
+    """Copy out what we need while still in the zenoh callback.
+
+    The attachment of a transition names the publishing session (one run of a robot).
+    """
+    attachment = sample.attachment
+    source = None
+    if attachment is not None:
+        try:
+            source = attachment.to_bytes().decode("ascii") or None
+        except UnicodeDecodeError:
+            source = None
     return (
         sample.payload.to_bytes(),
         str(sample.encoding),
@@ -331,6 +341,13 @@ def _sample_parts(sample: zenoh.Sample) -> tuple[bytes, str, str, str | None, bo
         source,
         sample.kind == zenoh.SampleKind.PUT,
     )
+
+
+def _on_alive(
+    stream: Any, payload: bytes, encoding: str, key_expr: str, source: str | None, put: bool
+) -> None:
+    if put:
+        stream.robot_appeared(_robot_of(key_expr))
 
 
 def _robot_of(key_expr: str) -> str:
@@ -359,36 +376,54 @@ class EventBus:
         self._closing = False
         self._closed = False
         self._last_seq: int | None = None
+        self._history: deque[tuple[int, bytes]] = deque(maxlen=config.history)
         self._callbacks: list[Callable[[InstructionMessage], None]] = []
         self._instruction_sub: Any = None
         self._machine_queryable: Any = None
         self._machine_payload: bytes | None = None
         self._session = _open_session(config)
         self._opened_at = time.monotonic()
+        self._source = str(self._session.zid())  # names this run to observers
+        # Queries (history, machine) are answered apart from user callbacks, so a slow
+        # instruction callback cannot hold up an observer catching up.
+        self._service = _Dispatcher(f"saypick-bus-{robot_id}-service")
+        self._inbound = _Dispatcher(f"saypick-bus-{robot_id}-instructions")
         try:
-            self._state_pub = self._advanced_publisher("state", config.history)
-            self._dialogue_pub = self._advanced_publisher("dialogue", SIDE_CACHE)
-            self._perception_pub = self._advanced_publisher("perception", SIDE_CACHE)
+            self._state_pub = self._session.declare_publisher(
+                key(robot_id, "state"),
+                encoding=JSON,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
+            # Declared before the token: whoever sees us alive can fetch what we published.
+            self._history_queryable = self._session.declare_queryable(
+                key(robot_id, "state"),
+                lambda query: self._service.submit(self._answer_history, query),
+            )
+            self._dialogue_pub = self._cached_publisher("dialogue")
+            self._perception_pub = self._cached_publisher("perception")
             self._alive = self._session.liveliness().declare_token(key(robot_id, "alive"))
         except BaseException:
             self._session.close()
+            self._service.stop()
+            self._inbound.stop()
             raise
-        self._dispatcher = _Dispatcher(f"saypick-bus-{robot_id}")
         _OPEN.add(self)
         log.debug("bus of %s listening on %s", robot_id, ", ".join(config.listen) or "nothing")
 
-    def _advanced_publisher(self, channel: str, cache: int) -> zext.AdvancedPublisher:
+    def _cached_publisher(self, channel: str) -> zext.AdvancedPublisher:
+        # zenoh.ext subscribers with history get the last SIDE_CACHE samples on joining.
         return zext.declare_advanced_publisher(
             self._session,
             key(self.robot_id, channel),
             encoding=JSON,
             congestion_control=zenoh.CongestionControl.BLOCK,
             reliability=zenoh.Reliability.RELIABLE,
-            cache=zext.CacheConfig(cache),
-            # Sequence numbers let subscribers order samples and spot gaps; the heartbeat
-            # lets them notice a missed last sample and fetch it from the cache.
-            sample_miss_detection=zext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=0.1),
-            publisher_detection=True,  # late-joining subscribers find us and query the cache
+            cache=zext.CacheConfig(SIDE_CACHE),
+            # Sequence numbers order the cache (the alternative, timestamps, needs
+            # zenoh's timestamping turned on).
+            sample_miss_detection=zext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=None),
+            publisher_detection=True,
         )
 
     # context manager -------------------------------------------------------------------
@@ -407,20 +442,24 @@ class EventBus:
     def publish_state(self, event: Mapping[str, Any]) -> dict[str, Any]:
         """Publish one transition; `schema` and `robot` are filled in when absent.
 
-        Raises MessageError (a ValueError) for an event that breaks the state schema or
-        whose `seq` does not increase.
+        `seq` numbers this bus's transitions 1, 2, 3, ... (a skipped number shows up at
+        observers as a gap). Raises MessageError (a ValueError) for an event that breaks
+        the state schema or whose `seq` is not above the last one.
         """
         msg = self._complete(event, "state")
         msg.setdefault("reason", None)
         _raise_invalid("state event", messages.check_state(msg))
         with self._lock:
             self._check_usable()
-            if self._last_seq is not None and msg["seq"] <= self._last_seq:
+            floor = 0 if self._last_seq is None else self._last_seq
+            if msg["seq"] <= floor:
                 raise MessageError(
-                    f"state event: field 'seq' must increase, got {msg['seq']} after "
-                    f"{self._last_seq}"
+                    f"state event: field 'seq' must be above {floor} (a bus numbers its "
+                    f"transitions 1, 2, 3, ...), got {msg['seq']}"
                 )
-            self._state_pub.put(messages.encode(msg))
+            payload = messages.encode(msg)
+            self._history.append((msg["seq"], payload))
+            self._state_pub.put(payload, attachment=self._source)
             self._last_seq = msg["seq"]
         return msg
 
@@ -460,6 +499,22 @@ class EventBus:
         if self._closing:
             raise BusError(f"the bus of robot {self.robot_id!r} is closed")
 
+    def _answer_history(self, query: zenoh.Query) -> None:
+        """Reply with each transition after `?after=N`, as published, oldest first."""
+        try:
+            after_text = query.parameters.get("after") or "0"
+            after = int(after_text) if after_text.isdigit() else 0
+            with self._lock:
+                backlog = [payload for seq, payload in self._history if seq > after]
+            for payload in backlog:
+                query.reply(
+                    key(self.robot_id, "state"), payload, encoding=JSON, attachment=self._source
+                )
+        except zenoh.ZError as exc:
+            log.debug("could not answer a history query: %s", exc)
+        finally:
+            query.drop()
+
     # the machine queryable -------------------------------------------------------------
     def serve_machine(self, structure: Mapping[str, Any]) -> str:
         """Answer queries on saypick/<robot>/machine with the structure; returns its checksum.
@@ -473,7 +528,7 @@ class EventBus:
             if self._machine_queryable is None:
                 self._machine_queryable = self._session.declare_queryable(
                     key(self.robot_id, "machine"),
-                    lambda query: self._dispatcher.submit(self._answer_machine, query),
+                    lambda query: self._service.submit(self._answer_machine, query),
                 )
         return reply["checksum"]
 
@@ -488,7 +543,7 @@ class EventBus:
 
     # inbound instructions --------------------------------------------------------------
     def on_instruction(self, callback: Callable[[InstructionMessage], None]) -> None:
-        """Call `callback` (on the bus's dispatcher thread) with every valid instruction.
+        """Call `callback` (on the bus's instruction thread) with every valid instruction.
 
         Malformed messages are logged on logger "saypick.bus" and dropped. Keep the
         callback short: hand work to the machine rather than doing it there.
@@ -499,7 +554,7 @@ class EventBus:
             if self._instruction_sub is None:
                 self._instruction_sub = self._session.declare_subscriber(
                     key(self.robot_id, "instruction"),
-                    lambda sample: self._dispatcher.submit(
+                    lambda sample: self._inbound.submit(
                         self._handle_instruction, *_sample_parts(sample)
                     ),
                 )
@@ -519,9 +574,7 @@ class EventBus:
             try:
                 callback(message)
             except Exception:  # one failing callback must not starve the others
-                log.exception(
-                    "instruction callback %s failed", getattr(callback, "__qualname__", callback)
-                )
+                log.exception("instruction callback %s failed", _name(callback))
 
     # closing ---------------------------------------------------------------------------
     def close(self) -> None:
@@ -536,37 +589,38 @@ class EventBus:
         try:
             self._linger()
         finally:
-            for entity in (self._instruction_sub, self._machine_queryable):
-                if entity is not None:
-                    _quietly(entity.undeclare)
-            self._dispatcher.stop()
+            if self._instruction_sub is not None:
+                _quietly(self._instruction_sub.undeclare)
+            self._inbound.stop()
             self._closed = True
             _quietly(self._alive.undeclare)
             self._session.close()
+            self._service.stop()
 
     def _linger(self) -> None:
         """Wait until every observer we can reach has the last transition we published.
 
         An observer started before us connects within CONNECT_RETRY_MS of our listening,
         so a run shorter than `linger_s` first stays up that long; then we ask each
-        observer (queryable saypick/@observers/*) what it received from this session.
+        observer (queryable saypick/@observers/*) how far it got, which also tells it
+        what to fetch if it is behind.
         """
         if self._last_seq is None:
             return
         wait = self._opened_at + self.config.linger_s - time.monotonic()
         if wait > 0:
             time.sleep(wait)
-        source = str(self._session.zid())
-        selector = f"{OBSERVERS}/*?robot={self.robot_id};source={source}"
+        selector = (
+            f"{OBSERVERS}/*?robot={self.robot_id};source={self._source};last={self._last_seq}"
+        )
         deadline = time.monotonic() + ACK_TIMEOUT_S
         while True:
-            behind = self._observers_behind(selector, source, deadline)
+            behind = self._observers_behind(selector, deadline)
             if not behind:
                 return
             if time.monotonic() >= deadline:
                 log.warning(
-                    "closing the bus of %s while %d observer(s) have not acknowledged "
-                    "transition #%d: %s",
+                    "closing the bus of %s while %d observer(s) lack transitions up to #%d: %s",
                     self.robot_id,
                     len(behind),
                     self._last_seq,
@@ -575,24 +629,23 @@ class EventBus:
                 return
             time.sleep(0.02)
 
-    def _observers_behind(self, selector: str, source: str, deadline: float) -> list[str]:
+    def _observers_behind(self, selector: str, deadline: float) -> list[str]:
         assert self._last_seq is not None
         timeout = max(0.05, min(1.0, deadline - time.monotonic()))
         behind = []
         try:
-            replies = self._session.get(selector, timeout=timeout)
-            for reply in replies:
-                if reply.ok is None:
-                    continue
+            for reply in self._session.get(selector, timeout=timeout):
                 sample = reply.ok
+                if sample is None:
+                    continue
                 try:
                     ack = messages.decode(sample.payload.to_bytes(), str(sample.encoding))
                 except MessageError as exc:
                     log.debug("ignored an observer's acknowledgement: %s", exc)
                     continue
-                if messages.check_ack(ack) or ack["source"] != source:
+                if messages.check_ack(ack) or ack["source"] != self._source:
                     continue
-                if ack["seq"] is None or ack["seq"] < self._last_seq:
+                if ack["seq"] < self._last_seq:
                     behind.append(f"{sample.key_expr} (at #{ack['seq']})")
         except zenoh.ZError as exc:
             log.debug("asking observers for acknowledgements failed: %s", exc)
@@ -603,7 +656,11 @@ def _quietly(fn: Callable[[], Any]) -> None:
     try:
         fn()
     except zenoh.ZError as exc:
-        log.debug("%s: %s", getattr(fn, "__qualname__", fn), exc)
+        log.debug("%s: %s", _name(fn), exc)
+
+
+def _name(fn: Any) -> str:
+    return str(getattr(fn, "__qualname__", fn))
 
 
 def _raise_invalid(what: str, problem: str | None) -> None:
@@ -621,7 +678,158 @@ class ReceivedState:
     robot: str
     message: dict[str, Any]
     raw: str
-    source: str | None  # the publishing session's zenoh id
+    source: str | None  # the publishing session (one run of the robot)
+
+
+@dataclass
+class _Run:
+    """What one subscription knows of one publishing session."""
+
+    robot: str
+    next: int | None = None  # the next seq to deliver; None until the first fetch is done
+    pending: dict[int, tuple[dict[str, Any], str]] = field(default_factory=dict)
+    fetching: bool = False
+    tries: int = 0  # fetches in a row that did not close the gap ahead
+
+
+class _StateStream:
+    """Delivers one subscription's transitions in seq order, each run from its #1.
+
+    Live samples wait here until they are next in line; what is missing (published before
+    we connected, or before our subscription reached the robot) is fetched from the
+    robot's history queryable. Runs only on the client's dispatcher thread.
+    """
+
+    MAX_TRIES = 3
+
+    def __init__(
+        self, client: BusClient, robot: str | None, callback: Callable[[ReceivedState], None]
+    ) -> None:
+        self.client = client
+        self.robot = robot
+        self.callback = callback
+        self.runs: dict[str, _Run] = {}
+        self.discovering: set[str] = set()
+
+    def watches(self, robot: str) -> bool:
+        return self.robot is None or self.robot == robot
+
+    def sample(
+        self,
+        payload: bytes,
+        encoding: str,
+        key_expr: str,
+        source: str | None,
+        put: bool,
+        fetched: bool = False,
+    ) -> None:
+        parsed = _parse_state(payload, encoding, key_expr) if put else None
+        if parsed is None:
+            return
+        robot, msg, raw = parsed
+        if not self.watches(robot):
+            return
+        if source is None:  # not from an EventBus: nothing to order it by
+            self.callback(ReceivedState(robot, msg, raw, None))
+            return
+        run = self.runs.setdefault(source, _Run(robot))
+        seq = msg["seq"]
+        if run.next is not None and seq < run.next:
+            return  # already delivered
+        run.pending.setdefault(seq, (msg, raw))
+        if fetched:
+            return  # settled when the fetch is done
+        if run.next is None:
+            self._fetch(robot, 0, source)
+            return
+        self._flush(source, run)
+        if run.pending:
+            self._fetch(robot, run.next - 1, source)
+
+    def robot_appeared(self, robot: str) -> None:
+        """A robot's token appeared: fetch what it published before we could hear it."""
+        if self.watches(robot) and robot not in self.discovering:
+            self.discovering.add(robot)
+            self._fetch(robot, 0, None)
+
+    def acknowledge(self, robot: str, source: str, last: int) -> int | None:
+        """How far this subscription got in a run; fetches the rest if behind."""
+        if not self.watches(robot):
+            return None
+        run = self.runs.setdefault(source, _Run(robot))
+        delivered = 0 if run.next is None else run.next - 1
+        if delivered < last:
+            self._fetch(robot, delivered, source)
+        return delivered
+
+    def _fetch(self, robot: str, after: int, source: str | None) -> None:
+        run = self.runs.get(source) if source is not None else None
+        if run is not None:
+            if run.fetching:
+                return
+            run.fetching = True
+        self.client._fetch_history(self, robot, after, source)
+
+    def fetched(self, robot: str, source: str | None) -> None:
+        if source is None:
+            self.discovering.discard(robot)
+        else:
+            self.runs[source].fetching = False
+        for name, run in self.runs.items():
+            if run.robot == robot and not run.fetching and run.pending:
+                self._settle(name, run)
+
+    def _settle(self, source: str, run: _Run) -> None:
+        first = min(run.pending)
+        if run.next is None:
+            if first > 1 and run.tries < self.MAX_TRIES:
+                run.tries += 1
+                self._fetch(run.robot, 0, source)
+                return
+            if first > 1:
+                log.warning(
+                    "[%s] transitions #1-#%d of this run are no longer kept by the robot",
+                    run.robot,
+                    first - 1,
+                )
+            run.next = first
+        self._flush(source, run)
+        if run.pending:
+            if run.tries < self.MAX_TRIES:
+                run.tries += 1
+                self._fetch(run.robot, run.next - 1, source)
+                return
+            first = min(run.pending)
+            log.warning("[%s] transitions #%d-#%d are missing", run.robot, run.next, first - 1)
+            run.next = first
+            self._flush(source, run)
+
+    def _flush(self, source: str, run: _Run) -> None:
+        assert run.next is not None
+        while run.next in run.pending:
+            msg, raw = run.pending.pop(run.next)
+            run.next += 1
+            run.tries = 0
+            self.callback(ReceivedState(run.robot, msg, raw, source))
+
+
+def _parse_state(
+    payload: bytes, encoding: str, key_expr: str
+) -> tuple[str, dict[str, Any], str] | None:
+    try:
+        raw = messages.decode_text(payload, encoding)
+        msg = messages.load_object(raw)
+    except MessageError as exc:
+        log.warning("ignored a malformed message on %s: %s", key_expr, exc)
+        return None
+    robot = _robot_of(key_expr)
+    problem = messages.check_state(msg)
+    if not problem and msg["robot"] != robot:
+        problem = f"field 'robot' is {msg['robot']!r} but the message came on {key_expr}"
+    if problem:
+        log.warning("ignored a malformed message on %s: %s", key_expr, problem)
+        return None
+    return robot, msg, raw
 
 
 class BusClient:
@@ -635,8 +843,7 @@ class BusClient:
         self._lock = threading.RLock()
         self._closed = False
         self._entities: list[Any] = []
-        self._state_keys: list[str] = []
-        self._seen: dict[str, int] = {}  # publishing session -> last seq delivered
+        self._streams: list[_StateStream] = []
         self._ack_queryable: Any = None
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._session = _open_session(self.config)
@@ -647,6 +854,11 @@ class BusClient:
     def __enter__(self) -> BusClient:
         return self
 
+    @property
+    def session(self) -> zenoh.Session:
+        """The process's one zenoh session, for extensions that need other keys. Do not close."""
+        return self._session
+
     def __exit__(self, *exc: object) -> None:
         self.close()
 
@@ -656,69 +868,68 @@ class BusClient:
     ) -> None:
         """Call `callback` with each valid transition of one robot (or all), in order.
 
-        Transitions published before this client connected are fetched from the robot's
-        cache first, so a run is seen from its first transition.
+        Each run is delivered from its first transition, even those published before this
+        client connected, with no seq skipped (as long as the robot keeps them: the last
+        `bus.history`). The callback runs on the client's dispatcher thread.
         """
         if robot is not None:
             check_robot_id(robot)
-        state_key = key(robot or "*", "state")
+        stream = _StateStream(self, robot, callback)
+        submit = self._dispatcher.submit
         with self._lock:
             self._check_usable()
             if self._ack_queryable is None:
                 # Declared before the subscriber: a robot that sees our subscription also
-                # sees where to ask for our acknowledgement.
+                # sees where to ask how far we got.
                 self._ack_queryable = self._session.declare_queryable(
-                    f"{OBSERVERS}/{self._zid}",
-                    lambda query: self._dispatcher.submit(self._answer_ack, query),
+                    f"{OBSERVERS}/{self._zid}", lambda query: submit(self._answer_ack, query)
                 )
                 self._entities.append(self._ack_queryable)
-            self._state_keys.append(state_key)
-            subscriber = zext.declare_advanced_subscriber(
-                self._session,
-                state_key,
-                lambda sample: self._dispatcher.submit(
-                    self._handle_state, callback, *_sample_parts(sample)
-                ),
-                history=zext.HistoryConfig(detect_late_publishers=True),
-                recovery=zext.RecoveryConfig(periodic_queries=None, heartbeat=True),
+            self._streams.append(stream)
+            self._entities.append(
+                self._session.declare_subscriber(
+                    key(robot or "*", "state"),
+                    lambda sample: submit(stream.sample, *_sample_parts(sample)),
+                )
             )
-            self._entities.append(subscriber)
+            self._entities.append(
+                self._session.liveliness().declare_subscriber(
+                    key(robot or "*", "alive"),
+                    lambda sample: submit(_on_alive, stream, *_sample_parts(sample)),
+                    history=True,
+                )
+            )
 
-    def _handle_state(
-        self,
-        callback: Callable[[ReceivedState], None],
-        payload: bytes,
-        encoding: str,
-        key_expr: str,
-        source: str | None,
-        put: bool,
+    def _fetch_history(
+        self, stream: _StateStream, robot: str, after: int, source: str | None
     ) -> None:
-        if not put:
-            return
+        submit = self._dispatcher.submit
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            if reply.ok is not None:
+                submit(stream.sample, *_sample_parts(reply.ok), True)
+
         try:
-            raw = messages.decode_text(payload, encoding)
-            msg = messages.load_object(raw)
-        except MessageError as exc:
-            log.warning("ignored a malformed message on %s: %s", key_expr, exc)
-            return
-        problem = messages.check_state(msg)
-        robot = _robot_of(key_expr)
-        if not problem and msg["robot"] != robot:
-            problem = f"field 'robot' is {msg['robot']!r} but the message came on {key_expr}"
-        if problem:
-            log.warning("ignored a malformed message on %s: %s", key_expr, problem)
-            return
-        if source is not None:
-            self._seen[source] = max(msg["seq"], self._seen.get(source, -1))
-        callback(ReceivedState(robot, msg, raw, source))
+            self._session.get(
+                f"{key(robot, 'state')}?after={after}",
+                zenoh.handlers.Callback(on_reply, lambda: submit(stream.fetched, robot, source)),
+                consolidation=zenoh.ConsolidationMode.NONE,  # every reply shares one key
+                timeout=FETCH_TIMEOUT_S,
+            )
+        except zenoh.ZError as exc:
+            log.debug("fetching the history of %s failed: %s", robot, exc)
+            submit(stream.fetched, robot, source)
 
     def _answer_ack(self, query: zenoh.Query) -> None:
         try:
             robot = query.parameters.get("robot") or ""
             source = query.parameters.get("source") or ""
-            watched = any(k in (key("*", "state"), key(robot, "state")) for k in self._state_keys)
-            if watched and source and not self._closed:
-                ack = messages.ack_reply(source, self._seen.get(source))
+            last_text = query.parameters.get("last") or "0"
+            last = int(last_text) if last_text.isdigit() else 0
+            reached = [s.acknowledge(robot, source, last) for s in self._streams]
+            reached = [r for r in reached if r is not None]
+            if reached and source and not self._closed:
+                ack = messages.ack_reply(source, min(reached))
                 query.reply(f"{OBSERVERS}/{self._zid}", messages.encode(ack), encoding=JSON)
         except zenoh.ZError as exc:
             log.debug("could not acknowledge: %s", exc)
@@ -882,7 +1093,6 @@ def observe(
         check_robot_id(robot)
     events: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
     deadline = None if timeout_s is None else time.monotonic() + timeout_s
-    last_seq: dict[str | None, int] = {}
     seen = 0
     try:
         with BusClient(config) as client:
@@ -914,16 +1124,6 @@ def observe(
                     print(f"[{name}] {'appeared' if alive else 'gone'}", file=out, flush=True)
                     continue
                 state: ReceivedState = item
-                seq = state.message["seq"]
-                previous = last_seq.get(state.source)
-                if previous is not None and seq != previous + 1:
-                    log.warning(
-                        "[%s] transitions after #%d are missing: next is #%d",
-                        state.robot,
-                        previous,
-                        seq,
-                    )
-                last_seq[state.source] = seq
                 print(state.raw if as_json else format_state(state.message), file=out, flush=True)
                 seen += 1
     except KeyboardInterrupt:

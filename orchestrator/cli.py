@@ -21,7 +21,28 @@ from orchestrator.errors import SaypickError
 EXIT_OK, EXIT_INCOMPLETE, EXIT_INPUT, EXIT_ABORTED, EXIT_FAULT = 0, 1, 2, 3, 4
 
 
+def _import_pybullet_quietly() -> None:
+    """pybullet prints its build date on stderr at import: noise in every command's output."""
+    import ctypes
+    import os
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 2)
+            try:
+                import pybullet  # noqa: F401
+            except ImportError:
+                pass
+            ctypes.CDLL(None).fflush(None)
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
 def main(argv: list[str] | None = None) -> int:
+    _import_pybullet_quietly()
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(

@@ -22,7 +22,7 @@ SCHEMA_VERSION = 1
 ROBOT_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$")
 ROBOT_ID_RULE = "1-64 characters: letters, digits, '-' or '_', starting with a letter or digit"
 JSON_ENCODINGS = ("application/json", "text/json", "text/plain", "zenoh/string", "zenoh/bytes")
-MAX_TEXT = 2000
+MAX_TEXT = 10000
 MAX_DETECTIONS = 1000
 
 ROLE_KINDS = {"operator": ("heard",), "robot": ("said", "asked")}
@@ -469,15 +469,15 @@ def check_machine_reply(msg: Mapping[str, Any]) -> str | None:
 ACK_FIELDS = {"source", "seq"}
 
 
-def ack_reply(source: str, seq: int | None) -> dict[str, Any]:
-    """What an observer has received so far from one publishing session."""
+def ack_reply(source: str, seq: int) -> dict[str, Any]:
+    """How far an observer got in one publishing session: every transition up to `seq`."""
     return {"schema": SCHEMA_VERSION, "source": source, "seq": seq}
 
 
 def check_ack(msg: Mapping[str, Any]) -> str | None:
     return _first(
         lambda: _fields(msg, ACK_FIELDS, set()),
-        lambda: None if msg["seq"] is None else _count(msg, "seq"),
+        lambda: _count(msg, "seq"),
         lambda: _name(msg, "source"),
     )
 

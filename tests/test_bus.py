@@ -115,7 +115,7 @@ def test_observer_started_first_sees_every_transition_of_each_run(tmp_path: Path
         out, _ = observer.communicate(timeout=30)
     finally:
         observer.kill()
-    assert observer.returncode == 0, errors.read_text() + str([json.loads(x)["seq"] for x in out.splitlines()])
+    assert observer.returncode == 0, errors.read_text()
     received = out.splitlines()
     assert received == sent  # every payload, in order, exactly as sent
     seqs = [json.loads(line)["seq"] for line in received]
@@ -300,9 +300,9 @@ def test_dialogue_and_perception_reach_a_subscriber_and_bad_events_are_refused()
             )
         with pytest.raises(MessageError, match="field 'seq' is missing"):
             bus.publish_state({k: v for k, v in transition(1).items() if k != "seq"})
-        bus.publish_state(transition(5))
-        with pytest.raises(MessageError, match="field 'seq' must increase, got 5 after 5"):
-            bus.publish_state(transition(5))
+        bus.publish_state(transition(1))
+        with pytest.raises(MessageError, match="field 'seq' must be above 1"):
+            bus.publish_state(transition(1))
         with pytest.raises(MessageError, match="field 'robot' is 'other'"):
             bus.publish_state({**transition(6), "robot": "other"})
 

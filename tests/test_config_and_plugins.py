@@ -54,8 +54,11 @@ def test_unknown_plugin_name_names_the_key_the_name_and_the_choices(tmp_path: Pa
     raw = default_raw()
     raw["plugins"]["robot"] = "ur5-real"
     path = _write(tmp_path, raw)
-    out = subprocess.run([*SAYPICK, "run", "--config", str(path), "--say", "x", "--no-bus"],
-                         capture_output=True, text=True)
+    out = subprocess.run(
+        [*SAYPICK, "run", "--config", str(path), "--say", "x", "--no-bus"],
+        capture_output=True,
+        text=True,
+    )
     assert out.returncode == 2
     assert "plugins.robot: unknown robot plugin 'ur5-real' (installed: pybullet)" in out.stderr
     assert "Traceback" not in out.stderr
@@ -64,7 +67,9 @@ def test_unknown_plugin_name_names_the_key_the_name_and_the_choices(tmp_path: Pa
 def test_wrong_kind_is_refused(tmp_path: Path) -> None:
     raw = default_raw()
     raw["plugins"]["detector"] = "ompl"
-    with pytest.raises(PluginError, match="plugins.detector: 'ompl' is a planner plugin, not a detector"):
+    with pytest.raises(
+        PluginError, match="plugins.detector: 'ompl' is a planner plugin, not a detector"
+    ):
         build_plugins(parse_config(raw, "bad.yaml"))
 
 
@@ -141,8 +146,10 @@ def test_bad_options_name_the_plugin(tmp_path: Path) -> None:
         (lambda r: r.update(robots=1), "unknown key 'robots'"),
         (lambda r: r["plugins"].update(gripper="x"), "unknown plugin kind 'plugins.gripper'"),
         (lambda r: r["plugins"].pop("planner"), "'plugins' has no choice for planner"),
-        (lambda r: r["dialogue"].update(max_clarifications="two"),
-         "'dialogue.max_clarifications' must be an integer"),
+        (
+            lambda r: r["dialogue"].update(max_clarifications="two"),
+            "'dialogue.max_clarifications' must be an integer",
+        ),
         (lambda r: r["task"].update(retries=2), "unknown key 'task.retries'"),
         (lambda r: r.update(robot_id="my robot"), "'robot_id' must match"),
     ],

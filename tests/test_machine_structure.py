@@ -5,8 +5,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import pytest
-
 from orchestrator.cli import main
 from orchestrator.machine import MODULES, WORKING, structure, transitions_table
 
@@ -37,7 +35,15 @@ def test_the_main_path_and_its_detours() -> None:
 
 def test_abort_and_fail_leave_every_working_state() -> None:
     e = edges()
-    assert set(WORKING) == {"listen", "ground", "clarify", "plan", "pick", "verify_pressure", "place"}
+    assert set(WORKING) == {
+        "listen",
+        "ground",
+        "clarify",
+        "plan",
+        "pick",
+        "verify_pressure",
+        "place",
+    }
     for name in WORKING:
         assert (name, "abort", "aborted") in e
         assert (name, "fail", "fault") in e

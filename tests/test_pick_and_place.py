@@ -42,12 +42,19 @@ class Recorder:
 
 
 def run_scenario(
-    name: str, cfg: Any = None, items: list[Instruction] | None = None,
-    registry: PluginRegistry | None = None, on_event: Any = None,
+    name: str,
+    cfg: Any = None,
+    items: list[Instruction] | None = None,
+    registry: PluginRegistry | None = None,
+    on_event: Any = None,
 ) -> tuple[Runner, Recorder, dict]:
     scenario = load_scenario(EXAMPLES / name)
-    runner = Runner(cfg or config(), Inbox(items or scenario_instructions(scenario)),
-                    registry=registry, use_bus=False)
+    runner = Runner(
+        cfg or config(),
+        Inbox(items or scenario_instructions(scenario)),
+        registry=registry,
+        use_bus=False,
+    )
     recorder = Recorder()
     runner.events.listeners.append(recorder)
     if on_event is not None:
@@ -84,7 +91,9 @@ def test_a_porous_target_fails_the_pressure_check_and_is_never_placed() -> None:
     _, rec, report = run_scenario("porous.yaml")
     first = report["instructions"][0]
     assert first["outcome"] == "grasp_failed"
-    episode = rec.transitions[: rec.transitions.index(("verify_pressure", "grasp_failed", "listen")) + 1]
+    episode = rec.transitions[
+        : rec.transitions.index(("verify_pressure", "grasp_failed", "listen")) + 1
+    ]
     assert ("verify_pressure", "retry", "pick") in episode  # one retry, as configured
     assert sum(1 for t in episode if t[0] == "pick") == 2
     assert not any(t[2] == "place" for t in episode)
@@ -110,7 +119,9 @@ def test_still_ambiguous_after_the_last_clarification_gives_up_and_says_so() -> 
     )
     _, rec, report = run_scenario("demo.yaml", cfg, [vague])
     assert report["instructions"][0]["outcome"] == "gave_up"
-    assert [t for t in rec.transitions if t[1] == "ambiguous"] == [("ground", "ambiguous", "clarify")]
+    assert [t for t in rec.transitions if t[1] == "ambiguous"] == [
+        ("ground", "ambiguous", "clarify")
+    ]
     assert ("ground", "gave_up", "listen") in rec.transitions
     assert any("not sure" in s for s in rec.said)
     final = boxes(report)
@@ -200,8 +211,9 @@ def test_abort_in_the_middle_of_carrying_puts_the_object_back() -> None:
             threading.Timer(0.3, runner.machine.request_abort, args=("operator: stop",)).start()
 
     scenario = load_scenario(EXAMPLES / "demo.yaml")
-    _, rec, report = run_scenario("demo.yaml", items=scenario_instructions(scenario)[:1],
-                                  on_event=abort_soon)
+    _, rec, report = run_scenario(
+        "demo.yaml", items=scenario_instructions(scenario)[:1], on_event=abort_soon
+    )
     final = boxes(report)
     assert all(box is not None for box in final.values()), final
     # back in its own box, or already released in the one it was sent to

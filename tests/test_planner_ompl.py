@@ -25,16 +25,20 @@ from orchestrator.types import (
     BinGeometry,
     CameraFrame,
     CameraModel,
+    CancelToken,
     Detection,
     GroundTruth,
+    ObjectSpec,
     PlanningFailed,
     PlanRequest,
     Pose,
     RobotDescription,
     RobotModel,
+    Scenario,
 )
 from plugins.planner import ompl_rrt
 from plugins.planner.ompl_rrt import OmplPlanner
+from plugins.robot.pybullet.backend import PyBulletRobot
 
 FLOOR_Z = 0.01
 BIN_CENTRES = {"tl": (-0.25, 0.25), "tr": (0.25, 0.25), "bl": (-0.25, -0.25), "br": (0.25, -0.25)}
@@ -58,6 +62,7 @@ class Thing:
     xy: tuple[float, float]
     yaw_deg: float = 0.0
     on: str | None = None  # name of the thing it rests on
+    floor: float = FLOOR_Z  # what it stands on when not on another thing
 
     @property
     def height(self) -> float:
@@ -184,7 +189,7 @@ class Scene:
     def _thing(self, t: Thing) -> None:
         c = self.client
         below = self.things[t.on].height if t.on else 0.0
-        z = FLOOR_Z + below + t.height / 2
+        z = (FLOOR_Z if t.on else t.floor) + below + t.height / 2
         if t.shape == "box":
             col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=t.size, physicsClientId=c)
             vis = pb.createVisualShape(
@@ -314,7 +319,7 @@ def top_z(scene: Scene, name: str) -> float:
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory) -> Scene:
-    s = Scene(xarm_with_cup(tmp_path_factory.mktemp("robot") / "iiwa_cup.urdf"))
+    s = Scene(xarm_with_cup(tmp_path_factory.mktemp("robot") / "arm_cup.urdf"))
     yield s
     pb.disconnect(physicsClientId=s.client)
 
@@ -351,7 +356,7 @@ def test_pick_pose_lies_on_the_top_surface_inside_the_footprint(scene, carton_pl
 def test_approach_ends_at_the_pick_pose_plus_overtravel(scene, carton_plan):
     approach = carton_plan.pick[1]
     pos_first, _ = scene.tool_pose(approach.waypoints[0])
-    pos_last, orn_last = scene.tool_pose(approach.waypoints[-1])
+    pos_last, _ = scene.tool_pose(approach.waypoints[-1])
     pick = np.array(carton_plan.pick_pose.position)
     over = ompl_rrt.DEFAULT_OPTIONS["overtravel_m"]
     assert np.allclose(pos_last, pick - [0, 0, over], atol=0.003)
@@ -386,10 +391,9 @@ def test_transit_waypoints_are_collision_free_in_the_real_scene(scene, carton_pl
     try:
         for q in carton_plan.pick[0].waypoints:
             assert not scene.hits(q), "to_pregrasp"
-        # Carrying: the real carton follows the cup as it was grasped.
-        pick_q = carton_plan.pick[1].waypoints[-1]
-        tool_pos, tool_orn = scene.tool_pose(pick_q)
-        inv_pos, inv_orn = pb.invertTransform(tool_pos, tool_orn)
+        # Carrying: the real carton follows the cup as it was grasped, at the pick pose.
+        grasp = carton_plan.pick_pose
+        inv_pos, inv_orn = pb.invertTransform(grasp.position, grasp.orientation)
         rel = pb.multiplyTransforms(inv_pos, inv_orn, *scene.poses["carton"])
         for q in carton_plan.place[0].waypoints:
             pos, orn = scene.tool_pose(q)
@@ -404,6 +408,34 @@ def test_transit_waypoints_are_collision_free_in_the_real_scene(scene, carton_pl
             assert not scene.hits(q), "home"
     finally:
         scene.restore("carton")
+
+
+def test_straight_segments_touch_nothing_but_the_target(scene, carton_plan):
+    target = scene.bodies["carton"]
+    for segment in (carton_plan.pick[1], carton_plan.lift[0]):
+        for q in segment.waypoints:
+            assert not scene.hits(q, ignore={target}), segment.name
+    # ...and the approach does reach into it: it ends below the seen surface.
+    assert scene.hits(carton_plan.pick[1].waypoints[-1])
+
+
+def test_transit_goes_around_an_obstacle_seen_only_in_depth(tmp_path):
+    # A post between the boxes, in no description: only the depth image shows it.
+    post = Thing("post", "box", (0.03, 0.03, 0.3), (0.0, -0.25), floor=0.0)
+    scene = Scene(xarm_with_cup(tmp_path / "arm.urdf"), (*THINGS, post))
+    planner = OmplPlanner({"seed": 3})
+    try:
+        plan = planner.planner_plan(request=scene.request("carton", "tr"))
+        to_pregrasp = plan.pick[0].waypoints
+        straight = ompl_rrt._densify(np.array([to_pregrasp[0], to_pregrasp[-1]]), 0.05)
+        # The direct joint-space move would hit the post; the planned one goes around it.
+        assert any(scene.hits(q) for q in straight)
+        for segment in (plan.pick[0], plan.place[0], plan.retreat[1]):
+            hits = [scene.hits(q, ignore={scene.bodies["carton"]}) for q in segment.waypoints]
+            assert not any(hits), segment.name
+    finally:
+        planner.close()
+        pb.disconnect(physicsClientId=scene.client)
 
 
 def test_place_pose_is_above_free_space_inside_the_destination(scene, carton_plan):
@@ -524,3 +556,56 @@ def test_interpreter_exits_without_leak_warnings(tmp_path):
     assert done.returncode == 0, done.stderr
     assert "planned" in done.stdout
     assert "leaked" not in done.stderr + done.stdout
+
+
+# --- with the pybullet robot backend -----------------------------------------------------
+
+
+def test_plan_executes_on_the_pybullet_backend():
+    def thing(oid, box, at, size, shape="box"):
+        return ObjectSpec(oid, shape, size, 1.0, ("red",), box, at)
+
+    scenario = Scenario(
+        name="planner-on-backend",
+        seed=5,
+        objects=(
+            thing("carton", "bl", (0.0, 0.1), (0.12, 0.10, 0.05)),
+            thing("can", "bl", (0.3, -0.3), (0.035, 0.12), shape="cylinder"),
+            thing("book", "tr", (0.0, 0.0), (0.16, 0.12, 0.03)),
+        ),
+        instructions=(),
+    )
+    robot = PyBulletRobot({})
+    planner = OmplPlanner({"seed": 1})
+    try:
+        robot.robot_load_scenario(scenario=scenario)
+        frame = robot.robot_capture()
+        labels = frame.truth.labels == frame.truth.object_ids.index("carton")
+        rows, cols = np.nonzero(labels)
+        box = BBox(cols.min(), rows.min(), cols.max() - cols.min() + 1, rows.max() - rows.min() + 1)
+        request = PlanRequest(
+            description=robot.robot_describe(),
+            frame=frame,
+            target=Detection(box, 1.0),
+            destination="tr",
+            start=robot.robot_joint_positions(),
+        )
+        plan = planner.planner_plan(request=request)
+        cancel = CancelToken()
+        for trajectory in plan.pick:
+            assert robot.robot_execute(trajectory=trajectory, cancel=cancel)
+        robot.robot_set_vacuum(on=True)
+        robot.robot_wait(seconds=0.5)
+        assert robot.robot_pressure().kpa < -30  # sealed on the carton's top
+        for trajectory in (*plan.lift, *plan.place):
+            assert robot.robot_execute(trajectory=trajectory, cancel=cancel)
+        robot.robot_set_vacuum(on=False)
+        robot.robot_wait(seconds=0.5)
+        for trajectory in plan.retreat:
+            assert robot.robot_execute(trajectory=trajectory, cancel=cancel)
+        where = {o.id: o.box for o in robot.robot_objects()}
+        assert where == {"carton": "tr", "can": "bl", "book": "tr"}
+        assert np.allclose(robot.robot_joint_positions(), robot.model.home, atol=0.01)
+    finally:
+        planner.close()
+        robot.robot_close()

@@ -64,9 +64,18 @@ def test_shipped_examples_are_valid() -> None:
     [
         ("    box: tl\n", "    box: tl\n    colour: red\n", "unknown key 'colour'", 10),
         ("  - id: duck\n", "  - id: can_a\n", "object id 'can_a' is used twice", 11),
-        ("    target: can_a\n    destination: tr\n  - text", "    target: nobody\n"
-         "    destination: tr\n  - text", "target 'nobody' names no object", 17),
-        ("at: [0.1, -0.2]", "at: [0.7, -0.2]", "at of 'can_a' must have both values in [-0.5, 0.5]", 10),
+        (
+            "    target: can_a\n    destination: tr\n  - text",
+            "    target: nobody\n    destination: tr\n  - text",
+            "target 'nobody' names no object",
+            17,
+        ),
+        (
+            "at: [0.1, -0.2]",
+            "at: [0.7, -0.2]",
+            "at of 'can_a' must have both values in [-0.5, 0.5]",
+            10,
+        ),
         ("color: red", "color: mauve", "unknown colour 'mauve'", 8),
         ("shape: mesh:duck", "shape: mesh:dragon", "unknown mesh 'dragon'", 12),
         ("shape: cylinder", "shape: pyramid", "unknown shape 'pyramid'", 6),

@@ -2,10 +2,10 @@
 
 How a plan is made (docs/planner.md has the long version):
 
-1. Perception. The depth frame is deprojected into world points. Inside the target's image
-   box the planner looks for a flat patch the suction cup fits on (height spread under the
-   cup plus an edge margin below `flat_tolerance_m`), nearest the box centre, at the level
-   of the target's top. The object's height is its top minus the lowest surface around it.
+1. Perception. The depth frame is deprojected into world points. In the target's image box
+   the target is the surface (split from others at depth steps) that lies inside the box
+   and fills it best; on it the planner takes the flat, level patch the suction cup fits
+   on nearest its middle. The object's height is its top minus the lowest surface around.
 2. Collision world, in the planner's own pybullet DIRECT client: the table, the boxes' walls
    and floors from the robot description, and the clutter seen in depth as boxes standing on
    a coarse height map. The target's cells are cleared from the map once it is picked.
@@ -57,6 +57,7 @@ DEFAULT_OPTIONS: dict[str, float | int] = {
     "linear_step_m": 0.01,  # tool-space step of the straight segments
     "flat_tolerance_m": 0.005,  # height spread allowed under the cup
     "edge_margin_m": 0.003,  # flat ring kept around the cup, away from edges
+    "max_tilt_deg": 20.0,  # steepest surface under the cup's lip that still seals
     "wall_clearance_m": 0.02,  # gap kept between the released object and the box walls
     "heightmap_cell_m": 0.01,  # cell size of the clutter height map
 }
@@ -69,6 +70,7 @@ _GOOD_ENOUGH = 3  # valid lines found before the search for a better yaw stops
 _MAX_IK_JUMP = 0.35  # rad (m) a joint may move between two 1 cm steps of a straight line
 _CLUTTER_MIN_HEIGHT = 0.008  # m above the known world that counts as clutter
 _HEIGHT_QUANTUM = 0.005  # clutter heights are rounded up to this
+_DEPTH_STEP_M = 0.012  # a height step this large between neighbouring pixels parts objects
 _SHAPES_PER_BODY = 16  # pybullet's limit on the children of one compound shape
 _TILE_M = 0.1  # obstacle boxes are grouped into bodies by tiles of this size
 _RRT_ATTEMPTS = 3
@@ -315,6 +317,43 @@ def _support_floor(desc: RobotDescription, xy: np.ndarray) -> float:
     return float(desc.table_height)
 
 
+def _target_pixels(
+    desc: RobotDescription, points: np.ndarray, valid: np.ndarray, in_box: np.ndarray
+) -> tuple[np.ndarray, tuple[float, float]]:
+    """Which pixels of a crop around the detection box are the target, and their centroid.
+
+    Without a mask the box also shows the floor, neighbours poking in at its corners and
+    objects lying on the target. Pixels above the known world split into surfaces at depth
+    steps; the target is the surface that lies inside the box and fills it best (objects
+    reaching in from outside do not lie inside it).
+    """
+    z = points[..., 2]
+    raised = valid & (z - _static_top(desc, points[..., 0], points[..., 1]) > _CLUTTER_MIN_HEIGHT)
+    z32 = np.where(valid, z, 0.0).astype(np.float32)
+    ring = np.ones((3, 3), np.uint8)
+    step = cv2.dilate(z32, ring) - cv2.erode(z32, ring)
+    count, labels, stats, centroids = cv2.connectedComponentsWithStats(
+        (raised & (step < _DEPTH_STEP_M)).astype(np.uint8), connectivity=4
+    )
+    rows, cols = np.nonzero(in_box)
+    bx0, by0, bx1, by1 = cols.min(), rows.min(), cols.max() + 1, rows.max() + 1
+    best, best_score = 0, 0.0
+    for i in range(1, count):
+        left, top, width, height, area = stats[i]
+        if area < 10:
+            continue
+        inter_w = max(0, min(left + width, bx1) - max(left, bx0))
+        inter_h = max(0, min(top + height, by1) - max(top, by0))
+        inter = inter_w * inter_h
+        iou = inter / (width * height + (bx1 - bx0) * (by1 - by0) - inter)
+        inside_share = float(np.count_nonzero(in_box[labels == i])) / area
+        if iou * inside_share > best_score:
+            best, best_score = i, iou * inside_share
+    if best == 0:  # nothing stands out above the known world: a flat sheet, say
+        return valid & in_box, ((bx0 + bx1 - 1) / 2.0, (by0 + by1 - 1) / 2.0)
+    return (labels == best) & in_box, (float(centroids[best][0]), float(centroids[best][1]))
+
+
 def _find_target(
     request: PlanRequest,
     points: np.ndarray,
@@ -353,30 +392,42 @@ def _find_target(
     highest = cv2.dilate(np.where(crop_valid, crop_z, -1e3).astype(np.float32), disc)
     lowest = cv2.erode(np.where(crop_valid, crop_z, 1e3).astype(np.float32), disc)
     flat = crop_valid & (highest - lowest <= options["flat_tolerance_m"])
+    # A cup pointing down seals only where the surface under its lip faces up: on a ball or
+    # a thin roll the lip meets the surface at a slant even where heights barely differ.
+    crop_pts = points[cy0:cy1, cx0:cx1]
+    tilt = np.full(crop_z.shape, 90.0, dtype=np.float32)
+    if min(crop_z.shape) >= 3:
+        across = crop_pts[1:-1, 2:] - crop_pts[1:-1, :-2]
+        down = crop_pts[2:, 1:-1] - crop_pts[:-2, 1:-1]
+        normal = np.cross(across, down)
+        length = np.maximum(np.linalg.norm(normal, axis=2), 1e-12)
+        inner = np.degrees(np.arccos(np.clip(np.abs(normal[..., 2]) / length, 0.0, 1.0)))
+        near_valid = cv2.erode(crop_valid.astype(np.uint8), np.ones((3, 3), np.uint8))[1:-1, 1:-1]
+        tilt[1:-1, 1:-1] = np.where(near_valid > 0, inner, 90.0)
+    lip_px = max(1, int(math.ceil(cup_radius / metres_per_px)))
+    lip = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * lip_px + 1, 2 * lip_px + 1))
+    flat &= cv2.dilate(tilt, lip) <= options["max_tilt_deg"]
     # The whole cup disc must stay inside the target's box.
     inside = np.zeros_like(flat)
     inside[
         max(0, y0 + radius_px - cy0) : max(0, y1 - radius_px - cy0),
         max(0, x0 + radius_px - cx0) : max(0, x1 - radius_px - cx0),
     ] = True
-    # The target's top level: what the middle of its box shows.
-    mid_x0, mid_x1 = x0 + (x1 - x0) // 4, x1 - (x1 - x0) // 4
-    mid_y0, mid_y1 = y0 + (y1 - y0) // 4, y1 - (y1 - y0) // 4
-    mid_valid = valid[mid_y0 : max(mid_y1, mid_y0 + 1), mid_x0 : max(mid_x1, mid_x0 + 1)]
-    mid_z = z[mid_y0 : max(mid_y1, mid_y0 + 1), mid_x0 : max(mid_x1, mid_x0 + 1)][mid_valid]
-    top_level = float(np.median(mid_z)) if mid_z.size else float(np.max(box_z))
-    candidates = flat & inside & (crop_z >= top_level - 0.01)
+    in_box = np.zeros_like(flat)
+    in_box[y0 - cy0 : y1 - cy0, x0 - cx0 : x1 - cx0] = True
+    target_px, centre = _target_pixels(request.description, crop_pts, crop_valid, in_box)
+    candidates = flat & inside & target_px
     if not candidates.any():
         raise PlanningFailed(
             f"{where}: no flat patch on top of the target fits the cup "
             f"(radius {cup_radius * 1000:.0f} mm + edge margin "
             f"{options['edge_margin_m'] * 1000:.0f} mm, flatness "
-            f"{options['flat_tolerance_m'] * 1000:.0f} mm)"
+            f"{options['flat_tolerance_m'] * 1000:.0f} mm, tilt at most "
+            f"{options['max_tilt_deg']:g} degrees)"
         )
     rows, cols = np.nonzero(candidates)
-    centre_u, centre_v = box.x + box.w / 2.0 - cx0 - 0.5, box.y + box.h / 2.0 - cy0 - 0.5
     spread = (highest - lowest)[rows, cols]
-    order = np.lexsort((spread, np.hypot(cols - centre_u, rows - centre_v)))
+    order = np.lexsort((spread, np.hypot(cols - centre[0], rows - centre[1])))
     r, c = rows[order[0]], cols[order[0]]
     disc_rows, disc_cols = np.nonzero(disc)
     disc_rows, disc_cols = disc_rows + r - radius_px, disc_cols + c - radius_px
@@ -400,17 +451,17 @@ def _find_target(
         lows.append(float(np.percentile(z[ring], 10)))
     base_z = max(min(lows), _support_floor(request.description, pick[:2]))
     height = max(surface_z - base_z, 0.01)
-    upper = np.zeros(valid.shape, dtype=bool)
-    upper[y0:y1, x0:x1] = True
-    upper &= valid & (z >= base_z + 0.5 * height)
-    xy = points[upper][:, :2]
-    if len(xy) == 0:
-        xy = pick[None, :2]
-    footprint_lo, footprint_hi = xy.min(axis=0), xy.max(axis=0)
-    # Cells of the object (grown by one) are cleared from the map once it is lifted.
-    mask = np.zeros(grid.seen.shape, dtype=np.uint8)
-    mask[grid.cell_of(xy[:, 0], xy[:, 1])] = 1
-    mask = cv2.dilate(mask, np.ones((3, 3), np.uint8))
+    xy = crop_pts[target_px][:, :2]
+    # Depth steps at the object's rim are not part of its surface: grow it by two pixels.
+    footprint_lo = xy.min(axis=0) - 2 * metres_per_px
+    footprint_hi = xy.max(axis=0) + 2 * metres_per_px
+    # The object's cells, rim included, are cleared from the map once it is lifted.
+    # (Not what stands higher next to it, or leans over it.)
+    rim = cv2.dilate(target_px.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    rim &= in_box & crop_valid & (crop_z <= surface_z + options["flat_tolerance_m"])
+    rim_xy = crop_pts[rim][:, :2]
+    mask = np.zeros(grid.seen.shape, dtype=bool)
+    mask[grid.cell_of(rim_xy[:, 0], rim_xy[:, 1])] = True
     return _Target(pick, height, footprint_lo, footprint_hi, np.nonzero(mask), base_z)
 
 
@@ -709,14 +760,18 @@ class _World:
             "box walls", [box for b in desc.bins for box in _bin_boxes(b, desc.table_height)]
         )
 
-    def set_held(self, half_extents: np.ndarray, offset: tuple[np.ndarray, np.ndarray]) -> None:
+    def set_held(self, half_extents: np.ndarray) -> None:
         c = self.client
         shape = pb.createCollisionShape(
             pb.GEOM_BOX, halfExtents=list(map(float, half_extents)), physicsClientId=c
         )
         self.held = pb.createMultiBody(0, shape, basePosition=[0, 0, -10], physicsClientId=c)
         pb.setCollisionFilterGroupMask(self.held, -1, 2, 0, physicsClientId=c)
-        self.held_offset = offset
+
+    def grip(self, q: np.ndarray, centre: np.ndarray) -> None:
+        """Hold the object (axis-aligned, centred at `centre`) as the cup at q grips it."""
+        pos, rot = self.tool_pose(q)
+        self.held_offset = (rot.T @ (centre - pos), rot.T)
 
     def held_pose(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         pos, rot = self.tool_pose(q)
@@ -810,11 +865,9 @@ def _rrt_connect(
     leaked when the interpreter exits.
     """
     n = len(start)
-    # Reseeding after the first query makes OMPL log an error; the reseed is what we want.
-    level = ou.getLogLevel()
-    ou.setLogLevel(ou.LOG_NONE)
+    # Reseeding after the first query is what makes plans repeatable (OMPL would log an
+    # error about it, but its log is off).
     ou.RNG.setSeed(seed)
-    ou.setLogLevel(level)
     space = ob.RealVectorStateSpace(n)
     bounds = ob.RealVectorBounds(n)
     for i in range(n):
@@ -867,8 +920,8 @@ class OmplPlanner:
     def __init__(self, options: dict | None = None) -> None:
         self.options = _check_options(options or {})
         self._world: _World | None = None
-        # OMPL logs every query at info level by default; our errors say what matters.
-        ou.setLogLevel(ou.LOG_WARN)
+        # OMPL logs every query by default; PlanningFailed says what matters.
+        ou.setLogLevel(ou.LOG_NONE)
 
     def close(self) -> None:
         if self._world is not None:
@@ -932,32 +985,9 @@ class OmplPlanner:
             if hit is not None:
                 raise PlanningFailed(f"the {name} configuration is in collision: {hit}")
 
-        # Pick: cup straight down on the patch, yaw free.
+        # The carried object: a box with the seen footprint, hanging under the cup.
         pick = target.pick_point
         h = target.height
-        approach = float(opt["approach_height_m"])
-        over = float(opt["overtravel_m"])
-        step = float(opt["linear_step_m"])
-        pick_col, pick_rot = self._best_column(
-            "pick",
-            pick,
-            bottom=-over,
-            top=approach + h,
-            checks=[
-                (approach, before, margin, False),  # pre-grasp: RRT goal
-                (approach + h, after, margin, True),  # lifted: carrying RRT start
-            ],
-            line_check=lambda q: world.collision(q, after, 0.0),
-            seeds=[start, home],
-            rng=rng,
-            step=step,
-        )
-        pick_q = pick_col.between(0.0, 0.0)[0]
-        q_pre = pick_col.between(approach, approach)[0]
-        q_lifted = pick_col.between(approach + h, approach + h)[0]
-
-        # The carried object: a box with the seen footprint, hanging under the cup.
-        tool_pos, tool_rot = world.tool_pose(pick_q)
         half = np.array(
             [
                 max(0.005, (target.footprint_hi[0] - target.footprint_lo[0]) / 2.0),
@@ -972,7 +1002,46 @@ class OmplPlanner:
                 pick[2] - h / 2.0,
             ]
         )
-        world.set_held(half, (tool_rot.T @ (centre - tool_pos), tool_rot.T))
+        world.set_held(half)
+
+        # Pick: cup straight down on the patch, yaw free. The pre-grasp rises above anything
+        # tall right beside the cup's way down; the lift raises the object's bottom the
+        # approach height above its old top, and clear of what stands around it.
+        cup_reach = model.cup_radius + margin + grid.cell
+        xs, ys = grid.centers()
+        beside = np.hypot(xs - target.pick_point[0], ys - target.pick_point[1]) <= cup_reach
+        approach = float(opt["approach_height_m"])
+        pre_grasp = max(
+            approach,
+            float(grid.seen[beside].max(initial=-np.inf)) + margin + 0.01 - target.pick_point[2],
+        )
+        # The approach may sink into the object, never into what it rests on.
+        over = min(float(opt["overtravel_m"]), max(0.0, pick[2] - target.base_z - 0.003))
+        step = float(opt["linear_step_m"])
+        reach_out = margin + grid.cell
+        lo_iy, lo_ix = grid.cell_of(*(target.footprint_lo - reach_out))
+        hi_iy, hi_ix = grid.cell_of(*(target.footprint_hi + reach_out))
+        around = float(cleared[lo_iy : hi_iy + 1, lo_ix : hi_ix + 1].max())
+        lift = max(approach, around + margin + 0.02 - pick[2]) + h
+        pick_col, pick_rot = self._best_column(
+            "pick",
+            pick,
+            bottom=-over,
+            top=max(lift, pre_grasp),
+            checks=[
+                (pre_grasp, before, margin, False),  # pre-grasp: RRT goal
+                (lift, after, margin, True),  # lifted: carrying RRT start
+            ],
+            line_check=lambda q: world.collision(q, after, 0.0),
+            seeds=[start, home],
+            rng=rng,
+            step=step,
+            grip=lambda q: world.grip(q, centre),
+        )
+        pick_q = pick_col.between(0.0, 0.0)[0]
+        q_pre = pick_col.between(pre_grasp, pre_grasp)[0]
+        q_lifted = pick_col.between(lift, lift)[0]
+        world.grip(pick_q, centre)
 
         # Place: lowest spot of the destination far enough from its walls.
         reach = float(
@@ -1031,9 +1100,9 @@ class OmplPlanner:
             place_pose=Pose(tuple(map(float, release)), _matrix_quat(place_rot)),  # type: ignore[arg-type]
             pick=(
                 Trajectory("to_pregrasp", to_pregrasp),
-                line("approach", pick_col.between(approach, -over)),
+                line("approach", pick_col.between(pre_grasp, -over)),
             ),
-            lift=(line("lift", pick_col.between(-over, approach + h)),),
+            lift=(line("lift", pick_col.between(-over, lift)),),
             place=(Trajectory("to_preplace", to_preplace), line("lower", lowering)),
             retreat=(line("raise", lowering[::-1]), Trajectory("home", go_home)),
         )
@@ -1051,6 +1120,7 @@ class OmplPlanner:
         seeds: list[np.ndarray],
         rng: np.random.Generator,
         step: float,
+        grip: Callable[[np.ndarray], None] | None = None,
     ) -> tuple[_Column, np.ndarray]:
         """The best reachable vertical line through `point` (tool down), over several yaws.
 
@@ -1090,7 +1160,7 @@ class OmplPlanner:
                     goal = point + np.array([0.0, 0.0, heights[k]])
                     q, err, angle = world.ik(goal, rot, False, prev, iterations=60)
                     if err > 2 * _IK_POSITION_TOL or angle > 2 * _IK_ANGLE_TOL:
-                        failed = f"the straight line leaves the reach {heights[k]:+.2f} m above"
+                        failed = f"the line leaves the reach {heights[k] * 100:+.0f} cm from it"
                     elif float(np.max(np.abs(q - prev))) > _MAX_IK_JUMP:
                         failed = f"IK jumps {float(np.max(np.abs(q - prev))):.2f} rad on the line"
                     qs[k] = prev = q
@@ -1099,14 +1169,16 @@ class OmplPlanner:
                 for k in sorted(qs):
                     hit = line_check(qs[k])
                     if hit is not None:
-                        failed = f"{hit} {heights[k]:+.2f} m above the {what} pose"
+                        failed = f"{hit} with the cup {heights[k] * 100:+.0f} cm from it"
                         break
             if failed is None:
+                if grip is not None:
+                    grip(q0)
                 for offset, against, margin, carrying in checks:
                     k = int(np.argmin(np.abs(heights - offset)))
                     hit = world.collision(qs[k], against, margin, carrying)
                     if hit is not None:
-                        failed = f"{hit} {offset:+.2f} m above the {what} pose"
+                        failed = f"{hit} with the cup {offset * 100:+.0f} cm from it"
                         break
             if failed is not None:
                 reasons.append(failed)
