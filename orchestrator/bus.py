@@ -12,10 +12,11 @@ configured endpoints and publishes under `saypick/<robot>/`:
 
 Observers and senders open a `BusClient`, which connects to those endpoints and listens
 nowhere (`BusConfig.as_client()`). An observer started before the robot sees every
-transition: the robot's publisher keeps a cache that a late-joining subscriber fetches
-(zenoh.ext history with late-publisher detection), and the robot's `close()` waits until
-every observer it can reach has acknowledged the last transition. docs/bus.md has the
-details.
+transition of every run, in order, from #1: transitions carry the publishing session in
+their attachment, the robot keeps them and answers history queries on its `state` key,
+and the observer fetches what it missed (from before it connected, or any gap) before
+delivering. The robot's `close()` asks each observer how far it got and waits until all
+have the last transition. docs/bus.md has the details.
 
 Zenoh callbacks never run our code directly: they copy the sample and hand it to a
 dispatcher thread, so a slow user callback cannot stall zenoh and nothing calls zenoh from
@@ -51,7 +52,6 @@ log = logging.getLogger("saypick.bus")
 PREFIX = "saypick"
 OBSERVERS = f"{PREFIX}/@observers"  # a verbatim chunk: `saypick/**` never matches it
 JSON = "application/json"
-CHANNELS = ("state", "dialogue", "perception", "instruction", "machine", "alive")
 CONNECT_RETRY_MS = 100  # observers started first reconnect this often until the robot is up
 ACK_TIMEOUT_S = 3.0  # how long close() waits for observers to catch up, after the linger
 FETCH_TIMEOUT_S = 2.0  # a history query to a robot gives up after this
@@ -65,6 +65,8 @@ __all__ = [
     "EventBus",
     "InstructionMessage",
     "ReceivedState",
+    "check_robot_id",
+    "format_state",
     "key",
     "observe",
     "query_machine",

@@ -242,6 +242,7 @@ def cmd_observe(args: argparse.Namespace) -> int:
     from orchestrator.bus import observe
 
     _, bus_config = _bus_config(args)
+    logging.getLogger("saypick.bus").setLevel(logging.INFO)  # say what we are watching
     return observe(
         bus_config,
         robot=args.robot,

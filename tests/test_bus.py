@@ -123,6 +123,28 @@ def test_observer_started_first_sees_every_transition_of_each_run(tmp_path: Path
     assert "missing" not in errors.read_text()
 
 
+def test_late_observer_gets_the_run_from_its_first_transition_and_gaps_are_reported(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    caplog.set_level(logging.WARNING, logger="saypick.bus")
+    port = free_port()
+    got: list[int] = []
+    with EventBus(robot_config(port, linger_s=0), ROBOT) as bus:
+        for seq in (1, 2, 3):
+            bus.publish_state(transition(seq))
+        with BusClient(robot_config(port)) as client:
+            # Joins after three transitions and while the robot is idle: the robot's token
+            # tells it to fetch them.
+            client.subscribe_states(lambda state: got.append(state.message["seq"]), ROBOT)
+            wait_for(lambda: got == [1, 2, 3], what="the first three transitions")
+            bus.publish_state(transition(4))
+            bus.publish_state(transition(6))  # 5 never existed: reported, then skipped
+            bus.publish_state(transition(7))
+            wait_for(lambda: got[-1:] == [7], what="the later transitions")
+    assert got == [1, 2, 3, 4, 6, 7]
+    assert any("[sim-1] transitions #5-#5 are missing" in r.getMessage() for r in caplog.records)
+
+
 SENDER = """
     import sys, time, zenoh
     from orchestrator.bus import BusConfig, send_instruction
