@@ -88,8 +88,9 @@ def key(robot: str, channel: str) -> str:
 
 
 def check_robot_id(robot: str) -> None:
+    """Raises BusConfigError (a ValueError) for an id that cannot be a key chunk."""
     if not isinstance(robot, str) or not messages.ROBOT_ID.match(robot):
-        raise ValueError(f"robot id {robot!r} is invalid: {messages.ROBOT_ID_RULE}")
+        raise BusConfigError(f"robot id {robot!r} is invalid: {messages.ROBOT_ID_RULE}")
 
 
 # --- configuration ----------------------------------------------------------------------
@@ -205,7 +206,7 @@ class BusConfig:
         return replace(self, listen=(), connect=tuple(targets))
 
     def zenoh_config(self) -> zenoh.Config:
-        """The explicit zenoh configuration: nothing comes from zenoh's defaults or environment."""
+        """The zenoh configuration, built key by key (never read from a file or ZENOH_CONFIG)."""
         config = zenoh.Config()
         config.insert_json5("mode", json.dumps(self.mode))
         config.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
@@ -1079,7 +1080,7 @@ def observe(
     config: BusConfig,
     robot: str | None = None,
     as_json: bool = False,
-    out: TextIO = sys.stdout,
+    out: TextIO | None = None,
     stop: threading.Event | None = None,
     max_events: int | None = None,
     timeout_s: float | None = None,
@@ -1089,8 +1090,10 @@ def observe(
     With `as_json`, each transition is one line holding the payload exactly as sent.
     Otherwise a readable line per transition, plus robots appearing and going away.
     Ends with 0 on Ctrl-C, `stop`, or after `max_events` transitions; `timeout_s` bounds
-    the wait, and ends with 1 when it runs out before `max_events` were seen.
+    the wait, and ends with 1 when it runs out before `max_events` were seen. Lines go
+    to `out` (default: sys.stdout at the time of the call).
     """
+    out = sys.stdout if out is None else out
     if robot is not None:
         check_robot_id(robot)
     events: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()

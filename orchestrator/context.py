@@ -216,6 +216,15 @@ class TaskContext:
             self.trail.append(_executed_part(trajectory, self.joints()))
         return ok
 
+    def execute_from_here(self, trajectory: Trajectory) -> bool:
+        """Run a trajectory from the robot's current joints, skipping the waypoints it is
+        already past (a guarded approach stops early; the lift must not push down first)."""
+        here = self.joints()
+        distances = np.linalg.norm(trajectory.waypoints - here[None, :], axis=1)
+        rest = trajectory.waypoints[int(np.argmin(distances)) + 1 :]
+        waypoints = np.vstack([here[None, :], rest])
+        return self.execute(Trajectory(trajectory.name, waypoints, trajectory.linear))
+
     def joints(self) -> np.ndarray:
         return np.asarray(self.plugins.robot.robot_joint_positions(), dtype=float)
 

@@ -140,6 +140,11 @@ class TaskMachine:
             raise RuntimeError(f"{name}: outcome '{outcome.trigger}' was refused by its guard")
         return True
 
+    def reset(self) -> None:
+        """Back to `listen` without a transition (a new trial on a freshly built scene)."""
+        self.ctx.cancel.clear()
+        self.machine.set_state(INITIAL)
+
     def run(self) -> str:
         while self.step():
             pass

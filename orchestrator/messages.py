@@ -16,6 +16,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from orchestrator.errors import SaypickError
 from orchestrator.types import BOX_CODES
 
 SCHEMA_VERSION = 1
@@ -28,7 +29,7 @@ MAX_DETECTIONS = 1000
 ROLE_KINDS = {"operator": ("heard",), "robot": ("said", "asked")}
 
 
-class MessageError(ValueError):
+class MessageError(SaypickError, ValueError):
     """A payload breaks a rule of its schema; the message names the field and the rule."""
 
 

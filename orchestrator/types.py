@@ -214,6 +214,9 @@ class RobotModel:
     tool_link: str
     max_joint_speed: float = 1.0  # rad/s (or m/s for prismatic joints)
     cup_radius: float = 0.015
+    # How uneven (bellows stroke) and how steep a surface the cup still seals on.
+    cup_compliance_m: float = 0.008
+    cup_max_tilt_deg: float = 30.0
 
 
 @dataclass(frozen=True)

@@ -30,6 +30,6 @@ def run(ctx: TaskContext) -> Outcome:
         ctx.plugins.robot.robot_wait(seconds=SEAL_POLL_S)
         waited += SEAL_POLL_S
     for trajectory in plan.lift:
-        if not ctx.execute(trajectory):
+        if not ctx.execute_from_here(trajectory):
             return Outcome("abort", f"stopped during {trajectory.name}")
     return Outcome("picked", f"attempt {ctx.attempts}")

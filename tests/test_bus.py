@@ -13,6 +13,7 @@ import sys
 import textwrap
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -47,7 +48,7 @@ def python(code: str, *args: str, **popen: object) -> subprocess.Popen:
     )
 
 
-def wait_for(predicate, timeout_s: float = 10.0, what: str = "condition") -> None:  # type: ignore[no-untyped-def]
+def wait_for(predicate: Callable[[], bool], timeout_s: float = 10.0, what: str = "it") -> None:
     deadline = time.monotonic() + timeout_s
     while not predicate():
         if time.monotonic() > deadline:
@@ -272,6 +273,32 @@ def test_liveliness_and_readable_observe_output() -> None:
         "[sim-1] #2 ep1 ground -> plan (go)",
         "[sim-1] gone",
     ]
+
+
+ROBOT_PROCESS = """
+    import sys, time
+    from orchestrator.bus import BusConfig, EventBus
+    bus = EventBus(BusConfig.from_dict({"listen": [f"tcp/127.0.0.1:{sys.argv[1]}"]}), "sim-1")
+    print("up", flush=True)
+    time.sleep(60)
+"""
+
+
+def test_liveliness_token_vanishes_when_the_robot_process_is_killed() -> None:
+    port = free_port()
+    seen: list[tuple[str, bool]] = []
+    with BusClient(robot_config(port)) as client:
+        client.subscribe_alive(lambda robot, alive: seen.append((robot, alive)))
+        robot = python(ROBOT_PROCESS, str(port), stdout=subprocess.PIPE)
+        try:
+            assert robot.stdout is not None and robot.stdout.readline().strip() == "up"
+            wait_for(lambda: seen == [(ROBOT, True)], what="the robot to appear")
+            robot.kill()  # no close(): the token must go with the process
+            robot.wait(10)
+            wait_for(lambda: seen == [(ROBOT, True), (ROBOT, False)], what="the robot to go")
+        finally:
+            robot.kill()
+            robot.wait(10)
 
 
 def test_dialogue_and_perception_reach_a_subscriber_and_bad_events_are_refused() -> None:

@@ -6,6 +6,7 @@ the candidates outlined and numbered, which is quicker to read than a list of bo
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 from typing import Any, TextIO
@@ -32,7 +33,12 @@ class ConsoleFeedback:
             )
         self.snapshot_dir = Path(options["snapshot_dir"]) if options.get("snapshot_dir") else None
         self.prefix = str(options.get("prefix", "robot> "))
-        self.stream: TextIO = sys.stderr if options.get("stream") == "stderr" else sys.stdout
+        stream = options.get("stream", "stdout")
+        if stream not in ("stdout", "stderr", "none"):
+            raise ValueError(f"stream must be stdout, stderr or none, not {stream!r}")
+        self.stream: TextIO = {"stdout": sys.stdout, "stderr": sys.stderr}.get(
+            stream, open(os.devnull, "w")  # noqa: SIM115 - lives as long as the plugin
+        )
         self._count = 0
 
     @hookimpl

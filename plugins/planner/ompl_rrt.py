@@ -55,9 +55,11 @@ DEFAULT_OPTIONS: dict[str, float | int] = {
     "release_height_m": 0.03,  # drop height of the object above the pile at the release spot
     "max_joint_step": 0.05,  # rad (m for prismatic joints) between consecutive waypoints
     "linear_step_m": 0.01,  # tool-space step of the straight segments
-    "flat_tolerance_m": 0.005,  # height spread allowed under the cup
+    # height spread allowed under the cup; by default the robot's cup compliance
+    "flat_tolerance_m": 0.008,
     "edge_margin_m": 0.003,  # flat ring kept around the cup, away from edges
-    "max_tilt_deg": 20.0,  # steepest surface under the cup's lip that still seals
+    # steepest surface under the cup's lip that still seals; by default the robot's
+    "max_tilt_deg": 30.0,
     "wall_clearance_m": 0.02,  # gap kept between the released object and the box walls
     "heightmap_cell_m": 0.01,  # cell size of the clutter height map
 }
@@ -919,6 +921,7 @@ class OmplPlanner:
 
     def __init__(self, options: dict | None = None) -> None:
         self.options = _check_options(options or {})
+        self._given = set(options or {})
         self._world: _World | None = None
         # OMPL logs every query by default; PlanningFailed says what matters.
         ou.setLogLevel(ou.LOG_NONE)
@@ -936,9 +939,14 @@ class OmplPlanner:
 
     @hookimpl
     def planner_plan(self, request: PlanRequest) -> PickPlacePlan:
-        opt = self.options
         desc = request.description
         model = desc.robot
+        opt = dict(self.options)
+        # What seals is the robot's cup's business: follow it unless told otherwise.
+        for key, value in (("flat_tolerance_m", model.cup_compliance_m),
+                           ("max_tilt_deg", model.cup_max_tilt_deg)):
+            if key not in self._given:
+                opt[key] = value
         try:
             dest = desc.bin(request.destination)
         except KeyError:

@@ -261,6 +261,8 @@ class PyBulletRobot:
             tool_link=TOOL_LINK,
             max_joint_speed=self.options["max_joint_speed"],
             cup_radius=self.suction.spec.cup_radius,
+            cup_compliance_m=self.suction.spec.seal_gap_m,
+            cup_max_tilt_deg=self.suction.spec.max_tilt_deg,
         )
 
     def _command(self, positions: np.ndarray, velocities: np.ndarray) -> None:

@@ -38,8 +38,10 @@ class SuctionSpec:
     open_kpa: float = -0.5  # valve open, cup in the air: the flow barely lowers the gauge
     porous_kpa: float = -3.0  # valve open against a porous surface: most air leaks through
     hold_kpa: float = -20.0  # vacuum needed before (and while) the cup holds a body
-    seal_gap_m: float = 0.005  # how far the bellows reach out to meet a surface
-    max_tilt_deg: float = 20.0  # surface normal to cup axis, beyond which the lip leaks
+    # A 1.5-fold bellows cup: its lip stretches about 8 mm to meet a surface and follows
+    # curvature up to ~30 degrees, which is what lets vacuum grippers take balls and cans.
+    seal_gap_m: float = 0.008  # how far the bellows reach out to meet a surface
+    max_tilt_deg: float = 30.0  # surface normal to cup axis, beyond which the lip leaks
     rim_points: int = 8
     ray_back_m: float = 0.01  # rays start this far inside the cup, to see surfaces it squeezes
 
