@@ -63,7 +63,7 @@ def replay_modules(episodes: int) -> dict[str, Replay]:
     return {name: Replay(name, script) for name, script in scripts.items()}
 
 
-def run_saypick(episodes: int) -> tuple[float, int]:
+def run_saypick(episodes: int, bus: object | None = None) -> tuple[float, int]:
     ctx = SimpleNamespace(
         cancel=CancelToken(),
         events=Events(),
@@ -74,6 +74,8 @@ def run_saypick(episodes: int) -> tuple[float, int]:
     )
     received = []
     ctx.events.listeners.append(lambda channel, payload: received.append(payload["seq"]))
+    if bus is not None:  # the real zenoh publication of every transition, as `run` does
+        ctx.events.listeners.append(lambda channel, payload: bus.publish_state(payload))
     machine = TaskMachine(ctx, "bench", modules=replay_modules(episodes))  # type: ignore[arg-type]
     start = time.perf_counter()
     machine.run()
@@ -96,18 +98,33 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--episodes", type=int, default=2000)
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--bus", action="store_true",
+                        help="also publish every transition on a real zenoh session")
     args = parser.parse_args()
+    bus = None
+    if args.bus:
+        import socket
+
+        from orchestrator.bus import BusConfig, EventBus
+
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        bus = EventBus(BusConfig.from_dict({"listen": [f"tcp/127.0.0.1:{port}"]}), "bench")
     ours, bare = [], []
     for _ in range(args.repeats):  # interleaved so both see the same machine state
-        t, n = run_saypick(args.episodes)
+        t, n = run_saypick(args.episodes, bus)
         ours.append(t / n * 1e6)
         t, n = run_bare(args.episodes)
         bare.append(t / n * 1e6)
     o, b = statistics.median(ours), statistics.median(bare)
     print(f"transitions per run:          {n}")
     print(f"bare transitions machine:     {b:8.2f} us/transition (median of {args.repeats})")
-    print(f"saypick TaskMachine:          {o:8.2f} us/transition")
-    print(f"overhead ratio (saypick/bare): {o / b:7.2f}x  (+{o - b:.2f} us per transition)")
+    print(f"saypick TaskMachine{' + zenoh' if bus else '        '}:  {o:8.2f} us/transition")
+    label = "saypick TaskMachine + zenoh" if bus is not None else "saypick TaskMachine"
+    print(f"overhead ratio ({label} / bare): {o / b:.2f}x  (+{o - b:.2f} us per transition)")
+    if bus is not None:
+        bus.close()
     return 0
 
 
