@@ -83,6 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="the operator's reply if the robot asks (repeatable, used in order)",
     )
     run.add_argument("--report", metavar="FILE", help="write a JSON report of outcomes and objects")
+    run.add_argument("--log", metavar="FILE",
+                     help="write every event (transitions, dialogue, perception) as JSON lines")
     run.add_argument("--no-bus", action="store_true", help="do not open the zenoh session")
     run.add_argument("--quiet", action="store_true", help="do not print transitions")
     run.set_defaults(func=cmd_run)
@@ -148,9 +150,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     else:
         raise SaypickError("nothing to do: give --say TEXT, or --scenario FILE with instructions")
     runner = Runner(config, Inbox(items), use_bus=False if args.no_bus else None)
+    log_file = None
     try:
         if not args.quiet:
             runner.events.listeners.append(print_transition())
+        if args.log:
+            log_file = open(args.log, "w", encoding="utf-8")  # noqa: SIM115 - closed below
+            runner.events.listeners.append(event_logger(log_file))
         if scenario is not None:
             runner.load_scenario(scenario)
         _stop_on_sigint(runner)
@@ -158,6 +164,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         report = runner.report()
     finally:
         runner.close()
+        if log_file is not None:
+            log_file.close()
     if args.report:
         write_report(args.report, report)
     if not args.quiet:
@@ -168,6 +176,16 @@ def cmd_run(args: argparse.Namespace) -> int:
         return EXIT_ABORTED
     placed = all(i["outcome"] == "placed" for i in report["instructions"])
     return EXIT_OK if placed else EXIT_INCOMPLETE
+
+
+def event_logger(stream):  # type: ignore[no-untyped-def]
+    """One JSON line per event, with its channel: a run's transcript to read afterwards."""
+
+    def write(channel: str, payload: dict) -> None:
+        stream.write(json.dumps({"channel": channel, **payload}) + "\n")
+        stream.flush()
+
+    return write
 
 
 def print_summary(report: dict) -> None:

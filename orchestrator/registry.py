@@ -132,7 +132,8 @@ class PluginRegistry:
             )
         if name in self.broken:
             raise PluginError(
-                f"{yaml_key}: plugin '{name}' could not be loaded: {self.broken[name]}"
+                f"{yaml_key}: plugin '{name}' could not be loaded: {self.broken[name]} "
+                f"(installed {kind} plugins: {choices})"
             )
         raise PluginError(f"{yaml_key}: unknown {kind} plugin '{name}' (installed: {choices})")
 

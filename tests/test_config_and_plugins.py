@@ -84,6 +84,7 @@ def test_a_plugin_whose_import_fails_is_reported_by_name() -> None:
         registry.get("asr", "shiny", "plugins.asr")
     assert "plugins.asr: plugin 'shiny' could not be loaded" in str(info.value)
     assert "ModuleNotFoundError" in str(info.value)
+    assert "(installed asr plugins: text)" in str(info.value)
 
 
 class HalfRobot:
