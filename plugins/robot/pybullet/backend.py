@@ -2,14 +2,13 @@
 
 The arm (assets/arm6.urdf) has the link lengths of a FANUC M-10iA, the arm of the system
 this project reproduces, and stands beyond the near (bottom) edge of the boxes, so that
-at home it is out of the camera's view. See docs/pybullet-backend.md.
+at home it is out of the camera's view. Everything but the arm's own numbers and its
+closed-form kinematics is `simrobot.SimulatedRobot`. See docs/pybullet-backend.md.
 """
 
 from __future__ import annotations
 
 import math
-import os
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -17,20 +16,8 @@ from typing import Any
 import numpy as np
 import pybullet as p
 
-from orchestrator.hookspecs import hookimpl
-from orchestrator.types import (
-    CameraFrame,
-    CancelToken,
-    ObjectState,
-    Pose,
-    PressureReading,
-    RobotDescription,
-    RobotModel,
-    Scenario,
-    Trajectory,
-)
-from plugins.robot.pybullet.suction import SuctionCup, SuctionSpec
-from plugins.robot.pybullet.workcell import CameraSpec, SimulationError, Workcell
+from orchestrator.types import Pose
+from plugins.robot.pybullet.simrobot import SimulatedRobot
 
 ARM_URDF = Path(__file__).resolve().parent / "assets" / "arm6.urdf"
 JOINT_NAMES = ("joint_1", "joint_2", "joint_3", "joint_4", "joint_5", "joint_6")
@@ -38,11 +25,6 @@ TOOL_LINK = "cup"
 # Upper arm leaning back, forearm raised, cup pointing forward and down: clear of the view.
 HOME = (0.0, -0.35, -0.75, 0.0, 1.2, 0.0)
 MOTOR_FORCES = (2000.0, 2000.0, 1500.0, 300.0, 300.0, 100.0)  # N m, as in the URDF
-ARRIVAL_TOLERANCE = 5e-4  # rad: close enough to a trajectory's last waypoint
-# Straight tool moves go slower than free ones, the guarded approach slowest, so that
-# it stops within a fraction of a millimetre of first contact.
-LINEAR_SPEED = 0.25  # m/s of the cup face
-APPROACH_SPEED = 0.08  # m/s
 
 
 @dataclass(frozen=True)
@@ -161,254 +143,32 @@ def _xyx_angles(m: np.ndarray) -> list[tuple[float, float, float]]:
     return [(a, b, c), (_wrap(a + math.pi), -b, _wrap(c + math.pi))]
 
 
-OPTION_DEFAULTS: dict[str, Any] = {
-    "gui": False,
-    "image_width": 512,
-    "image_height": 512,
-    "time_step": 1.0 / 240.0,
-    "shadows": False,
-    "max_joint_speed": 1.5,
-}
+GEOMETRY = ArmGeometry()
 
 
-def _check_options(options: dict[str, Any] | None) -> dict[str, Any]:
-    values = dict(OPTION_DEFAULTS)
-    allowed = ", ".join(sorted(OPTION_DEFAULTS))
-    for key, value in (options or {}).items():
-        if key not in OPTION_DEFAULTS:
-            raise ValueError(f"pybullet robot: unknown option '{key}' (allowed: {allowed})")
-        default = OPTION_DEFAULTS[key]
-        if isinstance(default, bool):
-            ok = isinstance(value, bool)
-        elif isinstance(default, int):
-            ok = isinstance(value, int) and not isinstance(value, bool) and 16 <= value <= 4096
-        else:
-            ok = isinstance(value, int | float) and not isinstance(value, bool) and value > 0
-        if not ok:
-            raise ValueError(f"pybullet robot: option '{key}' has a bad value {value!r} "
-                             f"(default {default!r})")
-        values[key] = float(value) if isinstance(default, float) else value
-    if values["time_step"] > 0.02:
-        raise ValueError("pybullet robot: option 'time_step' must be at most 0.02 s")
-    return values
-
-
-class PyBulletRobot:
+class PyBulletRobot(SimulatedRobot):
     """Simulated arm, boxes, camera and vacuum gripper, headless by default."""
 
     name = "pybullet"
-    kind = "robot"
+    urdf_path = str(ARM_URDF)
+    base_pose = Pose(GEOMETRY.base_position, GEOMETRY.base_orientation)
+    model_name = "arm6"
+    joint_names = JOINT_NAMES
+    joint_units = ("rad",) * len(JOINT_NAMES)
+    home = HOME
+    motor_forces = MOTOR_FORCES
+    tool_link = TOOL_LINK
 
     def __init__(self, options: dict[str, Any] | None = None) -> None:
-        self.options = _check_options(options)
-        headless = sys.platform.startswith("linux") and not os.environ.get("DISPLAY")
-        if self.options["gui"] and headless:
-            # pybullet ends the whole process when its window cannot open: refuse first
-            raise SimulationError("pybullet robot: option 'gui' needs a display (DISPLAY is unset)")
-        mode = p.GUI if self.options["gui"] else p.DIRECT
-        self.client = p.connect(mode)
-        if self.client < 0:
-            raise SimulationError("pybullet could not connect (a GUI needs a display)")
-        camera = CameraSpec(width=self.options["image_width"], height=self.options["image_height"])
-        self.workcell = Workcell(self.client, time_step=self.options["time_step"], camera=camera,
-                                 shadows=self.options["shadows"])
-        self.geometry = ArmGeometry()
-        self.scenario: Scenario | None = None
-        self._closed = False
-        self._rebuild()
-        self.model = self._make_model()
+        self.geometry = GEOMETRY
+        super().__init__(options)
         self.kinematics = Arm6Kinematics(self.geometry, self.model.lower_limits,
                                          self.model.upper_limits)
 
-    # --- set-up ----------------------------------------------------------------------
-
-    def _rebuild(self) -> None:
-        cid = self.client
-        self.workcell.reset()
-        self.robot = p.loadURDF(
-            str(ARM_URDF), self.geometry.base_position, self.geometry.base_orientation,
-            useFixedBase=True, physicsClientId=cid,
-        )
-        self.workcell.mark_robot(self.robot)
-        names = {}
-        for index in range(p.getNumJoints(self.robot, physicsClientId=cid)):
-            info = p.getJointInfo(self.robot, index, physicsClientId=cid)
-            names[info[1].decode()] = index
-            names[info[12].decode()] = index  # child link name -> the same index
-        self.joint_indices = tuple(names[n] for n in JOINT_NAMES)
-        self.cup_link = names[TOOL_LINK]
-        for index, q in zip(self.joint_indices, HOME, strict=True):
-            p.resetJointState(self.robot, index, q, 0.0, physicsClientId=cid)
-        self._command(np.asarray(HOME), np.zeros(len(HOME)))
-        self.suction = SuctionCup(cid, self.robot, self.cup_link, SuctionSpec(),
-                                  is_porous=self.workcell.is_porous)
-        self.workcell.step_listeners[:] = [self.suction.update]
-
-    def _make_model(self) -> RobotModel:
-        lower, upper = [], []
-        for index in self.joint_indices:
-            info = p.getJointInfo(self.robot, index, physicsClientId=self.client)
-            lower.append(float(info[8]))
-            upper.append(float(info[9]))
-        return RobotModel(
-            name="arm6",
-            urdf_path=str(ARM_URDF),
-            base_pose=Pose(self.geometry.base_position, self.geometry.base_orientation),
-            joint_names=JOINT_NAMES,
-            lower_limits=tuple(lower),
-            upper_limits=tuple(upper),
-            home=HOME,
-            tool_link=TOOL_LINK,
-            max_joint_speed=self.options["max_joint_speed"],
-            cup_radius=self.suction.spec.cup_radius,
-            cup_compliance_m=self.suction.spec.seal_gap_m,
-            cup_max_tilt_deg=self.suction.spec.max_tilt_deg,
-        )
-
-    def _command(self, positions: np.ndarray, velocities: np.ndarray) -> None:
-        p.setJointMotorControlArray(
-            self.robot, list(self.joint_indices), p.POSITION_CONTROL,
-            targetPositions=positions.tolist(), targetVelocities=velocities.tolist(),
-            forces=list(MOTOR_FORCES), physicsClientId=self.client,
-        )
-
-    def _check_open(self) -> None:
-        if self._closed:
-            raise SimulationError("the pybullet robot was closed; create a new one")
-
-    # --- helpers others may call (tests, tools) -------------------------------------------
+    def cup_position(self, q: np.ndarray | tuple[float, ...]) -> np.ndarray:
+        """World position of the cup face at joints `q` (closed-form forward kinematics)."""
+        return self.kinematics.forward(q)[0]
 
     def solve_ik(self, position: tuple[float, ...], yaw: float = 0.0) -> tuple[float, ...] | None:
         """Joints for the cup face at `position` pointing straight down (None: out of reach)."""
         return self.kinematics.inverse(position, yaw)
-
-    def cup_pose(self) -> tuple[np.ndarray, np.ndarray]:
-        """The cup face position and cup frame rotation, as simulated now."""
-        return self.suction.cup_pose()
-
-    # --- hooks ---------------------------------------------------------------------------
-
-    @hookimpl
-    def robot_load_scenario(self, scenario: Scenario) -> None:
-        self._check_open()
-        self._rebuild()
-        self.workcell.populate(scenario)
-        self.scenario = scenario
-
-    @hookimpl
-    def robot_describe(self) -> RobotDescription:
-        return RobotDescription(robot=self.model, bins=self.workcell.layout.bins(),
-                                table_height=0.0)
-
-    @hookimpl
-    def robot_capture(self) -> CameraFrame:
-        self._check_open()
-        return self.workcell.capture()
-
-    @hookimpl
-    def robot_joint_positions(self) -> tuple[float, ...]:
-        self._check_open()
-        states = p.getJointStates(self.robot, list(self.joint_indices), physicsClientId=self.client)
-        return tuple(float(s[0]) for s in states)
-
-    @hookimpl
-    def robot_execute(self, trajectory: Trajectory, cancel: CancelToken) -> bool:
-        """Follow the waypoints in joint space at up to max_joint_speed; a linear
-        `approach` stops as soon as the cup touches something."""
-        self._check_open()
-        waypoints = self._check_trajectory(trajectory)
-        guarded = trajectory.linear and trajectory.name == "approach"
-        speed = self.model.max_joint_speed
-        cup_speed = APPROACH_SPEED if guarded else LINEAR_SPEED if trajectory.linear else None
-        dt = self.workcell.time_step
-        commanded = np.asarray(self.robot_joint_positions())
-        for waypoint in waypoints:
-            delta = waypoint - commanded
-            steps = max(1, math.ceil(float(np.max(np.abs(delta))) / (speed * dt)))
-            if cup_speed is not None:
-                travel = np.linalg.norm(self.kinematics.forward(waypoint)[0]
-                                        - self.kinematics.forward(commanded)[0])
-                steps = max(steps, math.ceil(float(travel) / (cup_speed * dt)))
-            velocity = delta / (steps * dt)
-            for i in range(1, steps + 1):
-                if cancel.cancelled:
-                    self._hold()
-                    return False
-                self._command(commanded + delta * (i / steps), velocity)
-                self.workcell.step()
-                if guarded and self.suction.touching():
-                    self._hold()
-                    return True
-            commanded = waypoint
-        # let the joints arrive at the last waypoint before reporting done
-        self._command(commanded, np.zeros_like(commanded))
-        for _ in range(int(0.5 / dt)):
-            if cancel.cancelled:
-                self._hold()
-                return False
-            error = np.asarray(self.robot_joint_positions()) - commanded
-            if np.max(np.abs(error)) < ARRIVAL_TOLERANCE:
-                break
-            self.workcell.step()
-            if guarded and self.suction.touching():
-                self._hold()
-                break
-        return True
-
-    def _check_trajectory(self, trajectory: Trajectory) -> np.ndarray:
-        waypoints = np.asarray(trajectory.waypoints, dtype=float)
-        n = len(JOINT_NAMES)
-        if waypoints.ndim != 2 or waypoints.shape[1] != n or len(waypoints) == 0:
-            raise ValueError(f"trajectory '{trajectory.name}': waypoints must be an (N, {n}) "
-                             f"array, got shape {waypoints.shape}")
-        if not np.all(np.isfinite(waypoints)):
-            raise ValueError(f"trajectory '{trajectory.name}': waypoints must be finite")
-        lower = np.asarray(self.model.lower_limits) - 1e-3
-        upper = np.asarray(self.model.upper_limits) + 1e-3
-        bad = np.argwhere((waypoints < lower) | (waypoints > upper))
-        if len(bad):
-            row, col = bad[0]
-            raise ValueError(
-                f"trajectory '{trajectory.name}': waypoint {row} puts {JOINT_NAMES[col]} at "
-                f"{waypoints[row, col]:.3f} rad, outside [{lower[col] + 1e-3:.3f}, "
-                f"{upper[col] - 1e-3:.3f}]"
-            )
-        return waypoints
-
-    def _hold(self) -> None:
-        """Stop where the arm is now."""
-        here = np.asarray(self.robot_joint_positions())
-        self._command(here, np.zeros_like(here))
-
-    @hookimpl
-    def robot_set_vacuum(self, on: bool) -> None:
-        self._check_open()
-        self.suction.set_valve(on)
-
-    @hookimpl
-    def robot_wait(self, seconds: float) -> None:
-        self._check_open()
-        if not math.isfinite(seconds) or seconds < 0:
-            raise ValueError(f"robot_wait: seconds must be a finite number >= 0, not {seconds!r}")
-        self.workcell.step(int(round(seconds / self.workcell.time_step)))
-
-    @hookimpl
-    def robot_pressure(self) -> PressureReading:
-        self._check_open()
-        return PressureReading(kpa=float(self.suction.pressure_kpa),
-                               vacuum_on=self.suction.valve_open)
-
-    @hookimpl
-    def robot_objects(self) -> list[ObjectState]:
-        self._check_open()
-        held = {self.suction.held_body} if self.suction.held_body is not None else set()
-        return self.workcell.object_states(held)
-
-    @hookimpl
-    def robot_close(self) -> None:
-        if not self._closed:
-            self._closed = True
-            try:
-                p.disconnect(physicsClientId=self.client)
-            except p.error:
-                pass  # already gone
