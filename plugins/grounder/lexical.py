@@ -25,24 +25,12 @@ import cv2
 import numpy as np
 
 from orchestrator.hookspecs import hookimpl
+from orchestrator.scenario import PALETTE
 from orchestrator.types import BOX_CODES, CameraFrame, Detection, Grounding
 
 # --- lexicon -------------------------------------------------------------------------
 
-# The scenario palette (docs: SCENARIO_FORMAT.md); rendered pixels are these times shading.
-PALETTE: dict[str, tuple[float, float, float]] = {
-    "red": (0.85, 0.10, 0.10),
-    "orange": (1.00, 0.50, 0.00),
-    "yellow": (0.95, 0.85, 0.10),
-    "green": (0.10, 0.65, 0.20),
-    "blue": (0.10, 0.30, 0.85),
-    "purple": (0.50, 0.20, 0.70),
-    "pink": (1.00, 0.55, 0.70),
-    "brown": (0.45, 0.28, 0.12),
-    "black": (0.08, 0.08, 0.08),
-    "white": (0.95, 0.95, 0.95),
-    "gray": (0.50, 0.50, 0.50),
-}
+# Colour words name the scenario palette; rendered pixels are these times shading.
 COLOR_NAMES: tuple[str, ...] = tuple(PALETTE)
 
 _COLOR_SYNONYMS: dict[str, tuple[str, ...]] = {
