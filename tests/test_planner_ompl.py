@@ -501,9 +501,24 @@ def test_target_without_depth_says_so(scene, planner):
         planner.planner_plan(request=replace(request, frame=frame))
 
 
-def test_round_target_has_no_flat_patch(scene, planner):
-    with pytest.raises(PlanningFailed, match="no flat patch"):
-        planner.planner_plan(request=scene.request("ball", "br"))
+def test_a_ball_is_picked_on_its_crown(scene, planner):
+    # No patch of a 3 cm ball is flat, but a bellows cup seals on its top: the planner
+    # goes where the lip meets the surface most evenly and lets the pressure check decide.
+    plan = planner.planner_plan(request=scene.request("ball", "br"))
+    pick = np.array(plan.pick_pose.position)
+    ball = scene.things["ball"]
+    assert math.dist(pick[:2], scene.poses["ball"][0][:2]) < 0.006
+    assert abs(pick[2] - top_z(scene, "ball")) < 0.004
+    assert ball.size[0] > CUP_RADIUS
+
+
+def test_a_target_narrower_than_the_cup_is_refused(scene, planner):
+    request = scene.request("carton", "tr")
+    box = request.target.box
+    side = 8.0  # pixels: about 2.4 cm at this camera, less than the cup's 3 cm lip
+    small = BBox(box.x + box.w / 2 - side / 2, box.y + box.h / 2 - side / 2, side, side)
+    with pytest.raises(PlanningFailed, match="no flat patch.*whole lip"):
+        planner.planner_plan(request=replace(request, target=replace(request.target, box=small)))
 
 
 def test_unknown_destination_says_so(scene, planner):

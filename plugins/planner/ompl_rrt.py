@@ -4,8 +4,10 @@ How a plan is made (docs/planner.md has the long version):
 
 1. Perception. The depth frame is deprojected into world points. In the target's image box
    the target is the surface (split from others at depth steps) that lies inside the box
-   and fills it best; on it the planner takes the flat, level patch the suction cup fits
-   on nearest its middle. The object's height is its top minus the lowest surface around.
+   and fills it best; on it the planner predicts where the cup would seal (the lip's reach
+   below the first contact, the surface tilt under the lip) and takes the best place by
+   seal margin, room from the edges and nearness to the middle, the least bad one when
+   none is predicted to seal. The object's height is its top minus the lowest surface around.
 2. Collision world, in the planner's own pybullet DIRECT client: the table, the boxes' walls
    and floors from the robot description, and the clutter seen in depth as boxes standing on
    a coarse height map. The target's cells are cleared from the map once it is picked.
@@ -356,6 +358,98 @@ def _target_pixels(
     return (labels == best) & in_box, (float(centroids[best][0]), float(centroids[best][1]))
 
 
+_RIM_SAMPLES = 16  # points on the cup's lip where the seal is predicted (yaw is free)
+_SMOOTH_M = 0.003  # depth is smoothed over this scale before the surface normal is taken
+
+
+@dataclass
+class _Patch:
+    row: int
+    col: int
+    surface_z: float  # where the cup meets the surface first
+    seal: float  # predicted seal badness: <= 1 seals (worst of gap / compliance, tilt / limit)
+    reason: str  # what limits the seal there
+
+
+def _choose_patch(
+    crop_z: np.ndarray,
+    crop_valid: np.ndarray,
+    target: np.ndarray,
+    centre: tuple[float, float],
+    metres_per_px: float,
+    cup_radius: float,
+    body_radius: float,
+    compliance: float,
+    max_tilt_deg: float,
+) -> _Patch | None:
+    """The best place for the cup on the target's seen surface, or None when no place has
+    the whole lip on the target.
+
+    The seal is predicted as the cup will meet the surface: the guarded approach stops where
+    the cup's face first touches anything under its body (`body_radius`), neighbours
+    included; from there the lip must reach every point of its circle within the bellows'
+    `compliance`, on a surface no steeper than `max_tilt_deg`, all on the target. Among the
+    places predicted to seal, the best keeps the largest seal margin, stays away from the
+    target's edges and near its middle; when none is predicted to seal, the least bad one
+    is returned and the pressure check decides.
+    """
+    h, w = crop_z.shape
+    mask = target & crop_valid
+    if not mask.any():
+        return None
+    # Heights smoothed over the target alone (normalised convolution): neither the depth
+    # steps at its rim nor the neighbours bend the normals, and pixel noise averages out.
+    sigma = max(0.8, _SMOOTH_M / metres_per_px)
+    weight = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), sigma)
+    summed = cv2.GaussianBlur(np.where(mask, crop_z, 0.0).astype(np.float32), (0, 0), sigma)
+    smooth = summed / np.maximum(weight, 1e-6)
+    grad_y, grad_x = np.gradient(smooth.astype(float), metres_per_px)
+    tilt = np.degrees(np.arctan(np.hypot(grad_x, grad_y)))
+    # The first contact: the highest thing under the cup's body, whatever it belongs to.
+    body_px = max(1, int(math.ceil(body_radius / metres_per_px)))
+    body = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * body_px + 1, 2 * body_px + 1))
+    first_contact = cv2.dilate(np.where(crop_valid, crop_z, -1e3).astype(np.float32), body)
+    lip_px = cup_radius / metres_per_px
+    pad = int(math.ceil(lip_px)) + 1
+    mask_p = np.pad(mask, pad, constant_values=False)
+    smooth_p = np.pad(smooth, pad, constant_values=-1e3)
+    tilt_p = np.pad(tilt, pad, constant_values=90.0)
+    on_target = mask.copy()
+    worst_gap = first_contact - smooth
+    worst_tilt = tilt.copy()
+    for angle in np.linspace(0.0, 2.0 * math.pi, _RIM_SAMPLES, endpoint=False):
+        dr = int(round(lip_px * math.sin(angle)))
+        dc = int(round(lip_px * math.cos(angle)))
+        rows = slice(pad + dr, pad + dr + h)
+        cols = slice(pad + dc, pad + dc + w)
+        on_target &= mask_p[rows, cols]
+        worst_gap = np.maximum(worst_gap, first_contact - smooth_p[rows, cols])
+        worst_tilt = np.maximum(worst_tilt, tilt_p[rows, cols])
+    if not on_target.any():
+        return None
+    gap_share = worst_gap / compliance
+    tilt_share = worst_tilt / max_tilt_deg
+    seal = np.maximum(gap_share, tilt_share)
+    # Room between the lip and the target's edge, and distance from its middle, in metres.
+    inside = cv2.distanceTransform(np.pad(mask, 1).astype(np.uint8), cv2.DIST_L2, 5)[1:-1, 1:-1]
+    edge_room = inside * metres_per_px - cup_radius
+    rows_i, cols_i = np.indices((h, w))
+    off_centre = np.hypot(cols_i - centre[0], rows_i - centre[1]) * metres_per_px
+    cost = (
+        seal
+        + 0.5 * np.clip(1.0 - edge_room / 0.01, 0.0, 1.0)  # within 1 cm of an edge
+        + 0.5 * np.clip(off_centre / 0.05, 0.0, 2.0)  # per 5 cm from the middle
+    )
+    sealing = on_target & (seal <= 1.0)
+    if sealing.any():
+        cost = np.where(sealing, cost, np.inf)
+    else:
+        cost = np.where(on_target, seal + 0.1 * np.clip(off_centre / 0.05, 0.0, 2.0), np.inf)
+    r, c = np.unravel_index(int(np.argmin(cost)), cost.shape)
+    reason = "lip gap" if gap_share[r, c] >= tilt_share[r, c] else "surface tilt"
+    return _Patch(int(r), int(c), float(first_contact[r, c]), float(seal[r, c]), reason)
+
+
 def _find_target(
     request: PlanRequest,
     points: np.ndarray,
@@ -385,61 +479,34 @@ def _find_target(
     cup_radius = request.description.robot.cup_radius
     radius_px = max(1, int(math.ceil((cup_radius + options["edge_margin_m"]) / metres_per_px)))
 
-    # Spread of heights under a disc the size of the cup, around every pixel.
+    # Where the cup can go: the target's surface around the box, with room for the cup.
+    body_radius = cup_radius + float(options["edge_margin_m"])
     pad = radius_px + 2
     cx0, cy0 = max(0, x0 - pad), max(0, y0 - pad)
     cx1, cy1 = min(cam.width, x1 + pad), min(cam.height, y1 + pad)
     crop_z, crop_valid = z[cy0:cy1, cx0:cx1], valid[cy0:cy1, cx0:cx1]
-    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius_px + 1, 2 * radius_px + 1))
-    highest = cv2.dilate(np.where(crop_valid, crop_z, -1e3).astype(np.float32), disc)
-    lowest = cv2.erode(np.where(crop_valid, crop_z, 1e3).astype(np.float32), disc)
-    flat = crop_valid & (highest - lowest <= options["flat_tolerance_m"])
-    # A cup pointing down seals only where the surface under its lip faces up: on a ball or
-    # a thin roll the lip meets the surface at a slant even where heights barely differ.
     crop_pts = points[cy0:cy1, cx0:cx1]
-    tilt = np.full(crop_z.shape, 90.0, dtype=np.float32)
-    if min(crop_z.shape) >= 3:
-        across = crop_pts[1:-1, 2:] - crop_pts[1:-1, :-2]
-        down = crop_pts[2:, 1:-1] - crop_pts[:-2, 1:-1]
-        normal = np.cross(across, down)
-        length = np.maximum(np.linalg.norm(normal, axis=2), 1e-12)
-        inner = np.degrees(np.arccos(np.clip(np.abs(normal[..., 2]) / length, 0.0, 1.0)))
-        near_valid = cv2.erode(crop_valid.astype(np.uint8), np.ones((3, 3), np.uint8))[1:-1, 1:-1]
-        tilt[1:-1, 1:-1] = np.where(near_valid > 0, inner, 90.0)
-    lip_px = max(1, int(math.ceil(cup_radius / metres_per_px)))
-    lip = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * lip_px + 1, 2 * lip_px + 1))
-    flat &= cv2.dilate(tilt, lip) <= options["max_tilt_deg"]
-    # The whole cup disc must stay inside the target's box.
-    inside = np.zeros_like(flat)
-    inside[
-        max(0, y0 + radius_px - cy0) : max(0, y1 - radius_px - cy0),
-        max(0, x0 + radius_px - cx0) : max(0, x1 - radius_px - cx0),
-    ] = True
-    in_box = np.zeros_like(flat)
+    in_box = np.zeros(crop_z.shape, dtype=bool)
     in_box[y0 - cy0 : y1 - cy0, x0 - cx0 : x1 - cx0] = True
     target_px, centre = _target_pixels(request.description, crop_pts, crop_valid, in_box)
-    candidates = flat & inside & target_px
-    if not candidates.any():
-        raise PlanningFailed(
-            f"{where}: no flat patch on top of the target fits the cup "
-            f"(radius {cup_radius * 1000:.0f} mm + edge margin "
-            f"{options['edge_margin_m'] * 1000:.0f} mm, flatness "
-            f"{options['flat_tolerance_m'] * 1000:.0f} mm, tilt at most "
-            f"{options['max_tilt_deg']:g} degrees)"
-        )
-    rows, cols = np.nonzero(candidates)
-    spread = (highest - lowest)[rows, cols]
-    order = np.lexsort((spread, np.hypot(cols - centre[0], rows - centre[1])))
-    r, c = rows[order[0]], cols[order[0]]
-    disc_rows, disc_cols = np.nonzero(disc)
-    disc_rows, disc_cols = disc_rows + r - radius_px, disc_cols + c - radius_px
-    keep = (
-        (disc_rows >= 0)
-        & (disc_rows < crop_z.shape[0])
-        & (disc_cols >= 0)
-        & (disc_cols < crop_z.shape[1])
+    patch = _choose_patch(
+        crop_z,
+        crop_valid,
+        target_px,
+        centre,
+        metres_per_px,
+        cup_radius,
+        body_radius,
+        float(options["flat_tolerance_m"]),
+        float(options["max_tilt_deg"]),
     )
-    surface_z = float(np.median(crop_z[disc_rows[keep], disc_cols[keep]]))
+    if patch is None:
+        raise PlanningFailed(
+            f"{where}: no flat patch on top of the target fits the cup: no place has the "
+            f"whole lip (radius {cup_radius * 1000:.0f} mm) on the target's seen surface"
+        )
+    r, c = patch.row, patch.col
+    surface_z = patch.surface_z
     pick = points[cy0 + r, cx0 + c].copy()
     pick[2] = surface_z
 
