@@ -124,6 +124,19 @@ def build_parser() -> argparse.ArgumentParser:
     validate = sub.add_parser("validate", help="check scenario files (format 1)")
     validate.add_argument("files", nargs="+")
     validate.set_defaults(func=cmd_validate)
+
+    data = sub.add_parser("data", help="training data")
+    data_sub = data.add_subparsers(dest="data_command", required=True)
+    gen = data_sub.add_parser("generate", help="render scenes with ground truth and instructions")
+    gen.add_argument("--out", default="data", help="output folder (default: data)")
+    gen.add_argument("--split", choices=("train", "val", "zeroshot"), default="train")
+    gen.add_argument("--scenes", type=int, default=100, help="how many scenes (default: 100)")
+    gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument("--start", type=int, default=0, help="index of the first scene")
+    gen.add_argument("--image-size", type=int, default=512, help="square image side, pixels")
+    gen.add_argument("--workers", type=int, default=1, help="processes (default: 1)")
+    gen.add_argument("--quiet", action="store_true", help="no progress bar")
+    gen.set_defaults(func=cmd_data_generate)
     return parser
 
 
@@ -364,6 +377,23 @@ def cmd_validate(args: argparse.Namespace) -> int:
             print(f"saypick: error: {exc}", file=sys.stderr)
             bad += 1
     return EXIT_INPUT if bad else EXIT_OK
+
+
+def cmd_data_generate(args: argparse.Namespace) -> int:
+    from training.generate import generate
+
+    if args.scenes < 1 or args.workers < 1 or args.start < 0:
+        raise SaypickError("--scenes and --workers must be at least 1, --start at least 0")
+    if not 64 <= args.image_size <= 2048:
+        raise SaypickError(f"--image-size must be in [64, 2048], not {args.image_size}")
+    summary = generate(args.out, args.split, args.scenes, seed=args.seed,
+                       image_size=args.image_size, start=args.start, workers=args.workers,
+                       progress=not args.quiet)
+    print(f"saypick: wrote {args.scenes} {args.split} scenes to {summary['folder']}: "
+          f"{summary['objects']} objects, {summary['instructions']} instructions "
+          f"({summary['ambiguous_share']:.0%} ambiguous), "
+          f"{summary['seconds_per_scene']:.2f} s per scene")
+    return EXIT_OK
 
 
 if __name__ == "__main__":
