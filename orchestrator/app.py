@@ -15,7 +15,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from orchestrator.config import Config
-from orchestrator.context import Events, Inbox, Instruction, TaskContext
+from orchestrator.context import Events, Inbox, Instruction, Result, TaskContext
 from orchestrator.hookspecs import KINDS
 from orchestrator.machine import TaskMachine, structure
 from orchestrator.registry import PluginRegistry, Plugins
@@ -155,6 +155,14 @@ class Runner:
 
     def report(self) -> dict[str, Any]:
         objects = self.plugins.robot.robot_objects() or []
+        while (left := self.ctx.inbox.get(self.ctx.cancel)) is not None:
+            text = left.utterance.text or "(audio)"
+            truth = left.truth
+            self.ctx.results.append(Result(
+                text, "not_run", "the run ended before this instruction",
+                expected_target=truth.target if truth else None,
+                expected_destination=truth.destination if truth else None,
+            ))
         instructions = []
         for i, result in enumerate(self.ctx.results):
             entry = result.as_dict()

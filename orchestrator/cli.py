@@ -86,7 +86,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--log", metavar="FILE",
                      help="write every event (transitions, dialogue, perception) as JSON lines")
     run.add_argument("--no-bus", action="store_true", help="do not open the zenoh session")
-    run.add_argument("--quiet", action="store_true", help="do not print transitions")
+    run.add_argument("--quiet", action="store_true",
+                     help="print neither transitions nor the summary (the robot still talks)")
     run.set_defaults(func=cmd_run)
 
     serve = sub.add_parser("serve", help="keep running, taking instructions from the bus")
@@ -172,6 +173,9 @@ def cmd_run(args: argparse.Namespace) -> int:
             runner.events.listeners.append(event_logger(log_file))
         if scenario is not None:
             runner.load_scenario(scenario)
+        elif runner.plugins.robot.robot_objects() == []:
+            print("saypick: warning: no --scenario given and the simulated cell is empty "
+                  "(try --scenario examples/scenarios/demo.yaml)", file=sys.stderr)
         _stop_on_sigint(runner)
         final = runner.run()
         report = runner.report()
@@ -226,6 +230,10 @@ def _stop_on_sigint(runner) -> None:  # type: ignore[no-untyped-def]
         return
 
     def handler(signum, frame):  # type: ignore[no-untyped-def]
+        # The first Ctrl-C stops safely (an object in the cup is put back); a second one,
+        # for when that is not wanted, quits at once.
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        print("saypick: stopping safely; Ctrl-C again to quit at once", file=sys.stderr)
         runner.machine.request_abort("interrupted (Ctrl-C)")
 
     signal.signal(signal.SIGINT, handler)

@@ -169,6 +169,3 @@ def load_config(path: str | Path | None = None) -> Config:
         raise ConfigError(f"{where}: not valid YAML ({getattr(exc, 'problem', exc)})") from None
     return parse_config(raw, source)
 
-
-def shipped_configs() -> list[str]:
-    return sorted(p.name for p in resources.files("config").iterdir() if p.name.endswith(".yaml"))

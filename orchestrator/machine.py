@@ -8,8 +8,6 @@ emitted as an event (the bus publishes them) with a sequence number.
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
 import threading
 import time
@@ -18,13 +16,15 @@ from typing import Any
 from transitions import Machine
 
 from orchestrator.context import Outcome, TaskContext
+from orchestrator.messages import machine_checksum
 from states import STATE_MODULES
 
 log = logging.getLogger("saypick")
 
 SCHEMA = 1
 INITIAL = "listen"
-TERMINAL = ("done", "fault")  # `aborted` rests unless serving, then resumes
+TERMINAL = ("done", "fault")
+RESTING = ("aborted",)  # where `run` stops after an abort; `serve` resumes from it
 MODULES = {module.NAME: module for module in STATE_MODULES}
 WORKING = tuple(n for n in MODULES if n not in ("done", "fault", "aborted"))
 
@@ -52,10 +52,10 @@ def structure() -> dict[str, Any]:
         "initial": INITIAL,
         "states": list(MODULES),
         "terminal": list(TERMINAL),
+        "resting": list(RESTING),
         "transitions": transitions_table(),
     }
-    canonical = json.dumps(body, sort_keys=True, separators=(",", ":"))
-    return {**body, "checksum": hashlib.sha256(canonical.encode()).hexdigest()[:16]}
+    return {**body, "checksum": machine_checksum(body)}
 
 
 def mermaid() -> str:
@@ -65,6 +65,8 @@ def mermaid() -> str:
         lines.append(f"    {row['source']} --> {row['dest']}: {label}")
     for name in TERMINAL:
         lines.append(f"    {name} --> [*]")
+    for name in RESTING:
+        lines.append(f"    {name} --> [*]: run ends here")
     return "\n".join(lines) + "\n"
 
 

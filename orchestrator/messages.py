@@ -51,8 +51,10 @@ def canonical_json(value: Any) -> str:
 
 
 def machine_checksum(structure: Mapping[str, Any]) -> str:
-    """sha256 (hex) of the structure's canonical JSON."""
-    return hashlib.sha256(canonical_json(structure).encode("utf-8")).hexdigest()
+    """sha256 (hex) of the structure's canonical JSON, leaving out a checksum it carries,
+    so that `saypick graph --json` and the bus's `machine` reply show the same one."""
+    body = {k: v for k, v in structure.items() if k != "checksum"}
+    return hashlib.sha256(canonical_json(body).encode("utf-8")).hexdigest()
 
 
 def decode_text(payload: bytes, encoding: str | None = None) -> str:

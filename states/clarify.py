@@ -19,6 +19,8 @@ def run(ctx: TaskContext) -> Outcome:
         view=CandidateView(ctx.frame, list(ctx.detections), list(ctx.candidates), question)
     )
     reply = next_reply(ctx)
+    if ctx.cancel.cancelled:
+        return Outcome("abort", ctx.cancel.reason or "abort requested")
     if reply is None:
         ctx.say("I got no answer, so I'll skip this instruction.")
         ctx.finish("no_answer", "the operator gave no answer")

@@ -50,3 +50,15 @@ def test_nothing_to_do_is_a_clear_error() -> None:
     out = run()
     assert out.returncode == 2
     assert "nothing to do: give --say TEXT, or --scenario FILE" in out.stderr
+
+
+def test_stop_ends_the_run_and_the_rest_is_reported_not_run(tmp_path: Path) -> None:
+    report = tmp_path / "r.json"
+    out = run("--scenario", "examples/scenarios/demo.yaml", "--quiet", "--report", str(report),
+              "--say", "stop", "--say", "put the blue book in the top right box")
+    assert out.returncode == 3
+    data = json.loads(report.read_text())
+    assert [(i["text"], i["outcome"]) for i in data["instructions"]] == [
+        ("stop", "aborted"), ("put the blue book in the top right box", "not_run")
+    ]
+    assert data["final_state"] == "aborted"

@@ -57,11 +57,12 @@ def test_every_state_has_its_own_module_with_entry_logic() -> None:
             assert dest in MODULES
 
 
-def test_checksum_changes_with_the_structure() -> None:
+def test_checksum_is_stable_and_the_one_the_bus_serves() -> None:
+    from orchestrator.messages import machine_reply
+
     a = structure()
-    b = structure()
-    assert a["checksum"] == b["checksum"]
-    assert len(a["checksum"]) == 16
+    assert a["checksum"] == structure()["checksum"]
+    assert machine_reply("sim-1", a)["checksum"] == a["checksum"]
 
 
 def test_graph_prints_mermaid_and_json(capsys) -> None:

@@ -201,20 +201,51 @@ def test_abort_from_every_state_leaves_nothing_hanging(state: str) -> None:
         assert final["green_box_a"] == "bl"  # never carried off: put back where it was
 
 
-def test_abort_in_the_middle_of_carrying_puts_the_object_back() -> None:
-    """Abort while the arm is travelling with the object (from another thread, as the
-    bus would): it is put down where it was picked, never dropped over another box."""
-    import threading
+def abort_during_motion(state: str, after_steps: int, again_after: int | None = None):  # type: ignore[no-untyped-def]
+    """An abort `after_steps` physics steps into `state` (from the simulator's own step
+    callback, so it lands mid-trajectory), and optionally a second one during the safe stop."""
+    counts = {"in_state": 0, "aborted": 0}
 
-    def abort_soon(runner: Runner, channel: str, payload: dict) -> None:
-        if channel == "state" and payload["to"] == "place":
-            threading.Timer(0.3, runner.machine.request_abort, args=("operator: stop",)).start()
+    def on_event(runner: Runner, channel: str, payload: dict) -> None:
+        if channel != "state" or payload["to"] != state or counts.get("armed"):
+            return
+        counts["armed"] = 1
+        robot = runner.plugins.instances["robot"]
 
+        def tick(dt: float) -> None:
+            # count only while the object is in the cup: the abort finds it held
+            if runner.machine.state == state and robot.suction.held_body is not None:
+                counts["in_state"] += 1
+                if counts["in_state"] == after_steps:
+                    runner.machine.request_abort("operator: stop")
+            elif runner.machine.state == "aborted" and again_after is not None:
+                counts["aborted"] += 1
+                if counts["aborted"] == again_after:
+                    runner.machine.request_abort("operator: stop! stop!")
+
+        robot.workcell.step_listeners.append(tick)
+
+    return on_event
+
+
+@pytest.mark.parametrize(
+    ("state", "steps", "again"),
+    [("place", 150, None), ("pick", 30, None), ("place", 150, 40)],
+    ids=["carrying", "lifting", "stop-said-twice"],
+)
+def test_abort_mid_motion_puts_the_object_back_where_it_was(
+    state: str, steps: int, again: int | None
+) -> None:
+    """Abort while the arm moves with the object in the cup — even twice: it is put down
+    where it was picked, never dropped over another box."""
     scenario = load_scenario(EXAMPLES / "demo.yaml")
     _, rec, report = run_scenario(
-        "demo.yaml", items=scenario_instructions(scenario)[:1], on_event=abort_soon
+        "demo.yaml", items=scenario_instructions(scenario)[:1],
+        on_event=abort_during_motion(state, steps, again),
     )
+    assert (state, "abort", "aborted") in rec.transitions
+    assert report["final_state"] == "aborted"
+    assert report["instructions"][0]["outcome"] == "aborted"
     final = boxes(report)
+    assert final["red_can"] == "tl"
     assert all(box is not None for box in final.values()), final
-    # back in its own box, or already released in the one it was sent to
-    assert final["red_can"] in ("tl", "br")
