@@ -24,6 +24,6 @@ task:
 bus:
   enabled: true
   mode: peer
-  listen: ["tcp/127.0.0.1:7447"]   # loopback only
+  listen: ["tcp/127.0.0.1:7557"]   # loopback only
   connect: []
   multicast_scouting: false        # multicast fails in containers and CI

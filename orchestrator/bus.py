@@ -102,8 +102,8 @@ _PROTOCOLS = (*_IP_PROTOCOLS, "unixsock-stream")
 _RULES = {
     "enabled": "true or false",
     "mode": "peer or client",
-    "listen": "a list of endpoints such as tcp/127.0.0.1:7447",
-    "connect": "a list of endpoints such as tcp/127.0.0.1:7447",
+    "listen": "a list of endpoints such as tcp/127.0.0.1:7557",
+    "connect": "a list of endpoints such as tcp/127.0.0.1:7557",
     "multicast_scouting": "true or false",
     "linger_s": "a number of seconds in [0, 60]",
     "history": "an integer in [1, 1000000]",
@@ -116,7 +116,7 @@ class BusConfig:
 
     enabled: bool = True
     mode: str = "peer"
-    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)  # loopback only
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:7557",)  # loopback only
     connect: tuple[str, ...] = ()
     multicast_scouting: bool = False  # multicast fails in containers and CI
     linger_s: float = 0.5  # a short run stays up this long so observers can connect
@@ -232,7 +232,7 @@ class BusConfig:
 
 def _endpoint_problem(endpoint: Any) -> str | None:
     if not isinstance(endpoint, str):
-        return f"must be an endpoint string such as tcp/127.0.0.1:7447, got {endpoint!r}"
+        return f"must be an endpoint string such as tcp/127.0.0.1:7557, got {endpoint!r}"
     match = _ENDPOINT.match(endpoint)
     if not match:
         return f"{endpoint!r} is not an endpoint: expected <protocol>/<address> (tcp/HOST:PORT)"
@@ -242,7 +242,7 @@ def _endpoint_problem(endpoint: Any) -> str | None:
     if proto in _IP_PROTOCOLS:
         host_port = _HOST_PORT.match(addr)
         if not host_port:
-            return f"{endpoint!r}: address must be host:port, e.g. tcp/127.0.0.1:7447"
+            return f"{endpoint!r}: address must be host:port, e.g. tcp/127.0.0.1:7557"
         port = int(host_port["port"])
         if not 1 <= port <= 65535:
             return f"{endpoint!r}: port must be in 1-65535 (others connect to this exact port)"

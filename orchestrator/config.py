@@ -7,7 +7,7 @@ plugins:
   planner: {name: ompl, options: {planning_time_s: 1.0}}   # ... or a name with options
 dialogue: {max_clarifications: 2, object_margin: 0.1, box_margin: 0.1}
 task: {pick_retries: 1, pressure_threshold_kpa: -30.0, seal_timeout_s: 1.0}
-bus: {enabled: true, mode: peer, listen: [tcp/127.0.0.1:7447], multicast_scouting: false}
+bus: {enabled: true, mode: peer, listen: [tcp/127.0.0.1:7557], multicast_scouting: false}
 ```
 """
 

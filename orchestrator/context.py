@@ -23,6 +23,7 @@ from orchestrator.types import (
     Grounding,
     InstructionSpec,
     PickPlacePlan,
+    PressureReading,
     RobotDescription,
     Trajectory,
     Utterance,
@@ -134,6 +135,7 @@ class TaskContext:
     attempts: int = 0
     trail: list[Trajectory] = field(default_factory=list)  # motions since leaving home
     vacuum_on: bool = False
+    seal_reading: PressureReading | None = None  # the last reading while the cup met the target
     released_at_destination: bool = False
     fault_reason: str = ""
     _description: RobotDescription | None = None

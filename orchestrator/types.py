@@ -268,6 +268,7 @@ class PickPlacePlan:
 class PressureReading:
     kpa: float  # gauge pressure at the cup: 0 is atmosphere, negative is vacuum
     vacuum_on: bool
+    note: str = ""  # what a simulator knows about the seal ("the lip spans several bodies")
 
 
 @dataclass(frozen=True)

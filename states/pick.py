@@ -25,7 +25,8 @@ def run(ctx: TaskContext) -> Outcome:
     threshold = ctx.config.task.pressure_threshold_kpa
     waited = 0.0
     while waited < ctx.config.task.seal_timeout_s and not ctx.cancel.cancelled:
-        if ctx.plugins.robot.robot_pressure().kpa <= threshold:
+        ctx.seal_reading = ctx.plugins.robot.robot_pressure()
+        if ctx.seal_reading.kpa <= threshold:
             break
         ctx.plugins.robot.robot_wait(seconds=SEAL_POLL_S)
         waited += SEAL_POLL_S

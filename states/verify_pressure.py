@@ -16,6 +16,9 @@ def run(ctx: TaskContext) -> Outcome:
     ctx.set_vacuum(False)
     ctx.plugins.robot.robot_wait(seconds=task.release_wait_s)
     why = f"{reading.kpa:.1f} kPa, above the {task.pressure_threshold_kpa:.1f} kPa threshold"
+    seal = ctx.seal_reading  # what the cup met on the object, before the lift
+    if seal is not None and seal.note:
+        why += f"; on the object: {seal.kpa:.1f} kPa, {seal.note}"
     if ctx.attempts <= task.pick_retries:
         return Outcome("retry", f"no seal ({why}); attempt {ctx.attempts + 1}")
     assert ctx.plan is not None

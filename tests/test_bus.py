@@ -362,11 +362,11 @@ def test_dialogue_and_perception_reach_a_subscriber_and_bad_events_are_refused()
         ({"listn": []}, "bus.listn: unknown key"),
         ({"enabled": "yes"}, "bus.enabled: must be true or false, got 'yes'"),
         ({"mode": "router"}, "bus.mode: must be peer or client, got 'router'"),
-        ({"listen": "tcp/127.0.0.1:7447"}, "bus.listen: must be a list of endpoints"),
-        ({"listen": ["127.0.0.1:7447"]}, "bus.listen[0]: '127.0.0.1:7447' is not an endpoint"),
+        ({"listen": "tcp/127.0.0.1:7557"}, "bus.listen: must be a list of endpoints"),
+        ({"listen": ["127.0.0.1:7557"]}, "bus.listen[0]: '127.0.0.1:7557' is not an endpoint"),
         ({"listen": ["tcp/127.0.0.1:99999"]}, "bus.listen[0]: 'tcp/127.0.0.1:99999': port must"),
         ({"listen": ["tcp/localhost"]}, "bus.listen[0]: 'tcp/localhost': address must be host:"),
-        ({"connect": [7447]}, "bus.connect[0]: must be an endpoint string"),
+        ({"connect": [7557]}, "bus.connect[0]: must be an endpoint string"),
         ({"connect": ["http/127.0.0.1:80"]}, "protocol 'http' is not one of"),
         ({"multicast_scouting": 1}, "bus.multicast_scouting: must be true or false, got 1"),
         ({"mode": "client"}, "bus.connect: must list at least one router endpoint"),
@@ -385,12 +385,12 @@ def test_bad_bus_config_names_the_key_and_the_rule(bad: dict, message: str) -> N
 def test_config_defaults_and_the_client_side() -> None:
     config = BusConfig.from_dict({})
     assert (config.enabled, config.mode, config.multicast_scouting) == (True, "peer", False)
-    assert config.listen == ("tcp/127.0.0.1:7447",) and config.connect == ()
+    assert config.listen == ("tcp/127.0.0.1:7557",) and config.connect == ()
     client = BusConfig.from_dict(
-        {"listen": ["tcp/0.0.0.0:7500"], "connect": ["tcp/10.0.0.2:7447"]}
+        {"listen": ["tcp/0.0.0.0:7500"], "connect": ["tcp/10.0.0.2:7557"]}
     ).as_client()
     assert client.listen == ()
-    assert client.connect == ("tcp/10.0.0.2:7447", "tcp/127.0.0.1:7500")
+    assert client.connect == ("tcp/10.0.0.2:7557", "tcp/127.0.0.1:7500")
     assert client.as_client() == client
     with pytest.raises(BusError, match="bus.enabled is false"):
         EventBus(BusConfig.from_dict({"enabled": False}), ROBOT)

@@ -344,8 +344,12 @@ class SimulatedRobot(ABC):
     @hookimpl
     def robot_pressure(self) -> PressureReading:
         self._check_open()
+        seal = self.suction.last_seal
+        note = seal.reason
+        if seal.body is not None and self.workcell.is_porous(seal.body):
+            note = "the lip meets a porous surface: the air leaks through"
         return PressureReading(kpa=float(self.suction.pressure_kpa),
-                               vacuum_on=self.suction.valve_open)
+                               vacuum_on=self.suction.valve_open, note=note)
 
     @hookimpl
     def robot_objects(self) -> list[ObjectState]:
