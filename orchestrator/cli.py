@@ -138,6 +138,21 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--workers", type=int, default=1, help="processes (default: 1)")
     gen.add_argument("--quiet", action="store_true", help="no progress bar")
     gen.set_defaults(func=cmd_data_generate)
+
+    train = sub.add_parser("train", help="train a model on generated data")
+    train_sub = train.add_subparsers(dest="train_command", required=True)
+    det = train_sub.add_parser("detector", help="the ssd-objectness detector (docs/detector.md)")
+    det.add_argument("--data", default="data",
+                     help="generated data: DATA/train/, and DATA/val/ for AP50 (default: data)")
+    det.add_argument("--out", default="models/detector.pt", help="checkpoint to write")
+    det.add_argument("--epochs", type=int, default=40, help="epochs in all (default: 40)")
+    det.add_argument("--batch-size", type=int, default=16)
+    det.add_argument("--image-size", type=int, default=384, help="network input side, pixels")
+    det.add_argument("--seed", type=int, default=0)
+    det.add_argument("--resume", action="store_true", help="continue the checkpoint at --out")
+    det.add_argument("--max-minutes", type=float, help="stop before an epoch that would end later")
+    det.add_argument("--quiet", action="store_true", help="no progress bar")
+    det.set_defaults(func=cmd_train_detector)
     return parser
 
 
@@ -401,6 +416,17 @@ def cmd_data_generate(args: argparse.Namespace) -> int:
           f"{summary['objects']} objects, {summary['instructions']} instructions "
           f"({summary['ambiguous_share']:.0%} ambiguous), "
           f"{summary['seconds_per_scene']:.2f} s per scene")
+    return EXIT_OK
+
+
+def cmd_train_detector(args: argparse.Namespace) -> int:
+    from plugins.detector.ssd.train import TrainOptions, train
+
+    result = train(TrainOptions(data=args.data, out=args.out, epochs=args.epochs,
+                                batch_size=args.batch_size, image_size=args.image_size,
+                                seed=args.seed, resume=args.resume,
+                                max_minutes=args.max_minutes, progress=not args.quiet))
+    print(f"saypick: {args.out}: {result['epoch']} epochs trained")
     return EXIT_OK
 
 

@@ -1,0 +1,94 @@
+"""`detector: ssd-objectness` — a trained single-shot detector of "an object is here".
+
+It scores every anchor box as foreground or background only (the paper's section III-A),
+so objects of kinds it never saw are boxed too. Options:
+
+* `checkpoint` — the trained weights (default `models/detector.pt`); a relative path is
+  looked up from the working directory, then from the project root;
+* `score_threshold` — least objectness kept (default 0.3);
+* `nms_iou` — overlap above which the weaker of two boxes is dropped (default 0.45);
+* `max_detections` — at most this many boxes, best first (default 100).
+
+Train the weights with `saypick train detector` (docs/detector.md). torch is imported
+only when the plugin is constructed, so listing plugins stays fast.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from orchestrator.hookspecs import hookimpl
+from orchestrator.types import BBox, CameraFrame, Detection
+
+PROJECT_ROOT = Path(__file__).resolve().parents[3]
+DEFAULT_CHECKPOINT = "models/detector.pt"
+TRAIN_HINT = ("saypick train detector --data data --out models/detector.pt "
+              "(after `saypick data generate --split train` and `--split val`)")
+OPTION_DEFAULTS: dict[str, Any] = {
+    "checkpoint": DEFAULT_CHECKPOINT,
+    "score_threshold": 0.3,
+    "nms_iou": 0.45,
+    "max_detections": 100,
+}
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """A relative path: the working directory's file if there is one, else the project's."""
+    candidate = Path(path).expanduser()
+    if candidate.is_absolute() or candidate.exists():
+        return candidate
+    return PROJECT_ROOT / candidate
+
+
+def _number(options: dict[str, Any], key: str, low: float, high: float) -> float:
+    value = options.get(key, OPTION_DEFAULTS[key])
+    if isinstance(value, bool) or not isinstance(value, int | float) or not low <= value <= high:
+        raise ValueError(f"ssd-objectness detector: '{key}' must be a number in "
+                         f"[{low:g}, {high:g}], not {value!r}")
+    return float(value)
+
+
+class SSDObjectnessDetector:
+    name = "ssd-objectness"
+    kind = "detector"
+
+    def __init__(self, options: dict[str, Any] | None = None) -> None:
+        options = dict(options or {})
+        for key in options:
+            if key not in OPTION_DEFAULTS:
+                raise ValueError(f"ssd-objectness detector: unknown option '{key}' "
+                                 f"(allowed: {', '.join(sorted(OPTION_DEFAULTS))})")
+        self.score_threshold = _number(options, "score_threshold", 0.0, 1.0)
+        self.nms_iou = _number(options, "nms_iou", 0.0, 1.0)
+        limit = options.get("max_detections", OPTION_DEFAULTS["max_detections"])
+        if isinstance(limit, bool) or not isinstance(limit, int) or limit < 1:
+            raise ValueError(f"ssd-objectness detector: 'max_detections' must be an integer "
+                             f">= 1, not {limit!r}")
+        self.max_detections = limit
+        given = options.get("checkpoint", DEFAULT_CHECKPOINT)
+        if not isinstance(given, str | Path) or not str(given):
+            raise ValueError(f"ssd-objectness detector: 'checkpoint' must be a file path, "
+                             f"not {given!r}")
+        self.checkpoint = resolve_checkpoint(given)
+        if not self.checkpoint.is_file():
+            raise ValueError(f"ssd-objectness detector: no checkpoint at {self.checkpoint}; "
+                             f"train one with `{TRAIN_HINT}`, or set the 'checkpoint' option")
+        from plugins.detector.ssd.detect import LoadedDetector
+
+        try:
+            self.detector = LoadedDetector.from_checkpoint(self.checkpoint)
+        except (OSError, RuntimeError, KeyError) as exc:
+            raise ValueError(f"ssd-objectness detector: cannot load {self.checkpoint}: "
+                             f"{exc}") from exc
+
+    @hookimpl
+    def detector_detect(self, frame: CameraFrame) -> list[Detection]:
+        found = self.detector.detect(frame.rgb, self.score_threshold, self.nms_iou,
+                                     self.max_detections)
+        return [Detection(box=BBox(*box), score=score) for box, score in found]
+
+
+@hookimpl
+def saypick_add_plugins(register) -> None:  # type: ignore[no-untyped-def]
+    register.add(SSDObjectnessDetector)

@@ -1,0 +1,100 @@
+"""Inference: image in, scored boxes out (pixel coordinates of the frame given)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from plugins.detector.ssd.model import (
+    DetectorConfig,
+    SSDObjectness,
+    anchors,
+    cxcywh_to_xyxy,
+    decode,
+    nms,
+)
+
+CHECKPOINT_FORMAT = 1
+PRE_NMS_TOP_K = 400  # boxes kept per image before NMS: bounds its cost
+
+
+def image_tensor(rgb: np.ndarray, size: int) -> torch.Tensor:
+    """(H, W, 3) uint8 RGB -> (3, size, size) uint8 tensor, area-resampled."""
+    if rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"expected an (H, W, 3) RGB image, not shape {tuple(rgb.shape)}")
+    if rgb.shape[0] != size or rgb.shape[1] != size:
+        shrink = rgb.shape[0] > size and rgb.shape[1] > size
+        rgb = cv2.resize(rgb, (size, size),
+                         interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    return torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).contiguous()
+
+
+@torch.no_grad()
+def predict(
+    model: SSDObjectness,
+    anchor_boxes: torch.Tensor,
+    images: torch.Tensor,
+    score_threshold: float,
+    nms_iou: float,
+    max_detections: int,
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Float images (N, 3, S, S) in [0, 1] -> per image (xyxy normalised boxes, scores),
+    best first, after thresholding, NMS and the cap."""
+    offsets, logits = model(images)
+    scores = torch.softmax(logits.float(), -1)[..., 1].cpu()
+    boxes = cxcywh_to_xyxy(decode(offsets.float().cpu(), anchor_boxes)).clamp(0.0, 1.0)
+    out = []
+    for b, s in zip(boxes, scores, strict=True):
+        keep = s >= score_threshold
+        b, s = b[keep], s[keep]
+        if len(s) > PRE_NMS_TOP_K:
+            top = torch.topk(s, PRE_NMS_TOP_K).indices
+            b, s = b[top], s[top]
+        # boxes clamped to nothing (off the image) are not objects
+        real = ((b[:, 2] - b[:, 0]) > 1e-4) & ((b[:, 3] - b[:, 1]) > 1e-4)
+        b, s = b[real], s[real]
+        kept = nms(b, s, nms_iou)[:max_detections]
+        out.append((b[kept], s[kept]))
+    return out
+
+
+@dataclass
+class LoadedDetector:
+    """A trained network with its anchors, ready to detect."""
+
+    model: SSDObjectness
+    config: DetectorConfig
+    anchor_boxes: torch.Tensor
+    device: torch.device
+    meta: dict
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, device: str = "cpu") -> LoadedDetector:
+        data = torch.load(Path(path), map_location="cpu", weights_only=False)
+        if not isinstance(data, dict) or data.get("kind") != "ssd-objectness":
+            raise ValueError(f"{path}: not an ssd-objectness checkpoint")
+        if data.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"{path}: checkpoint format {data.get('format')!r}, this version "
+                             f"reads format {CHECKPOINT_FORMAT}")
+        config = DetectorConfig.from_dict(data["config"])
+        model = SSDObjectness(config)
+        model.load_state_dict(data["model"])
+        model.eval().to(device)
+        meta = {k: data.get(k) for k in ("epoch", "epochs", "history", "options")}
+        return cls(model, config, anchors(config), torch.device(device), meta)
+
+    def detect(self, rgb: np.ndarray, score_threshold: float = 0.3, nms_iou: float = 0.45,
+               max_detections: int = 100) -> list[tuple[list[float], float]]:
+        """Boxes [x, y, w, h] in the pixels of `rgb`, with their objectness, best first."""
+        height, width = rgb.shape[:2]
+        image = image_tensor(rgb, self.config.image_size).float().div_(255.0)
+        boxes, scores = predict(self.model, self.anchor_boxes, image[None].to(self.device),
+                                score_threshold, nms_iou, max_detections)[0]
+        scale = torch.tensor([width, height, width, height], dtype=torch.float32)
+        pixels = (boxes * scale).tolist()
+        return [([x0, y0, x1 - x0, y1 - y0], float(score))
+                for (x0, y0, x1, y1), score in zip(pixels, scores.tolist(), strict=True)]

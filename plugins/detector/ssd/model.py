@@ -1,0 +1,193 @@
+"""A small single-shot multibox detector that scores boxes as object or background.
+
+The paper (section III-A) trains its SSD with two classes only, foreground and
+background, so that objects it never saw are still boxed. This is that detector, small
+enough to train from scratch on two CPU cores: a plain conv-BN-ReLU backbone with three
+output strides (8, 16, 32), a light top-down pathway so the fine map also sees context,
+and one shared head predicting, per anchor, 4 box offsets and 2 class logits.
+
+Boxes are normalised to the input side ([0, 1]) everywhere inside this package; pixel
+coordinates appear only at the plugin boundary.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+# Offsets are divided by these before regression (the SSD convention): centre offsets are
+# small fractions of an anchor, log-size ratios larger, and both then have similar spread.
+CENTER_VARIANCE = 0.1
+SIZE_VARIANCE = 0.2
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """Everything needed to rebuild the network and its anchors; stored in checkpoints."""
+
+    image_size: int = 384
+    widths: tuple[int, ...] = (16, 32, 64, 128, 160)  # stride 2, 4 (stem), 8, 16, 32
+    depths: tuple[int, ...] = (3, 3, 2)  # 3x3 convs at strides 8, 16, 32
+    neck_channels: int = 80
+    # Anchor sides as fractions of the image, per level (strides 8, 16, 32). The
+    # generated scenes hold objects of about 10 to 150 px at 512 px, i.e. 0.02 to 0.3.
+    anchor_scales: tuple[tuple[float, ...], ...] = ((0.028, 0.05), (0.08, 0.125), (0.19, 0.29))
+    aspect_ratios: tuple[float, ...] = (1.0, 2.0, 0.5)
+    strides: tuple[int, ...] = field(default=(8, 16, 32))
+
+    @property
+    def anchors_per_cell(self) -> int:
+        return len(self.anchor_scales[0]) * len(self.aspect_ratios)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> DetectorConfig:
+        known = {k: v for k, v in data.items() if k in cls.__dataclass_fields__}
+        if "anchor_scales" in known:
+            known["anchor_scales"] = tuple(tuple(s) for s in known["anchor_scales"])
+        for key in ("widths", "depths", "aspect_ratios", "strides"):
+            if key in known:
+                known[key] = tuple(known[key])
+        return cls(**known)
+
+
+def _conv(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, 3, stride=stride, padding=1, bias=False),
+        nn.BatchNorm2d(cout),
+        nn.ReLU(inplace=True),
+    )
+
+
+def _stage(cin: int, cout: int, depth: int) -> nn.Sequential:
+    """Halve the resolution, then `depth - 1` more convs at that resolution."""
+    return nn.Sequential(_conv(cin, cout, 2), *[_conv(cout, cout) for _ in range(depth - 1)])
+
+
+class SSDObjectness(nn.Module):
+    """Image (N, 3, S, S) in [0, 1] -> box offsets (N, A, 4) and class logits (N, A, 2)."""
+
+    def __init__(self, config: DetectorConfig) -> None:
+        super().__init__()
+        self.config = config
+        w = config.widths
+        self.stem = nn.Sequential(_conv(3, w[0], 2), _conv(w[0], w[1], 2), _conv(w[1], w[1]))
+        d = config.depths
+        self.stage8 = _stage(w[1], w[2], d[0])
+        self.stage16 = _stage(w[2], w[3], d[1])
+        self.stage32 = _stage(w[3], w[4], d[2])
+        c = config.neck_channels
+        self.lateral = nn.ModuleList([nn.Conv2d(ch, c, 1) for ch in (w[2], w[3], w[4])])
+        self.smooth = nn.ModuleList([_conv(c, c) for _ in range(3)])
+        a = config.anchors_per_cell
+        self.box_head = nn.Conv2d(c, a * 4, 3, padding=1)
+        self.cls_head = nn.Conv2d(c, a * 2, 3, padding=1)
+        self._init_heads()
+
+    def _init_heads(self) -> None:
+        # Start with a low foreground probability (about 1%): almost every anchor is
+        # background, and a uniform start makes the first steps' loss huge.
+        nn.init.normal_(self.cls_head.weight, std=0.01)
+        bias = self.cls_head.bias.detach().view(-1, 2)
+        bias[:, 0] = 0.0
+        bias[:, 1] = -math.log(99.0)
+        nn.init.normal_(self.box_head.weight, std=0.01)
+        nn.init.zeros_(self.box_head.bias)
+
+    def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = self.stem((images - 0.45) / 0.25)  # roughly zero-mean, unit-spread pixels
+        c8 = self.stage8(x)
+        c16 = self.stage16(c8)
+        c32 = self.stage32(c16)
+        p32 = self.lateral[2](c32)
+        p16 = self.lateral[1](c16) + F.interpolate(p32, size=c16.shape[-2:], mode="nearest")
+        p8 = self.lateral[0](c8) + F.interpolate(p16, size=c8.shape[-2:], mode="nearest")
+        boxes, logits = [], []
+        for feature, smooth in zip((p8, p16, p32), self.smooth, strict=True):
+            f = smooth(feature)
+            n = f.shape[0]
+            # (N, A*k, H, W) -> (N, H, W, A*k) -> (N, H*W*A, k): the order anchors() uses
+            boxes.append(self.box_head(f).permute(0, 2, 3, 1).reshape(n, -1, 4))
+            logits.append(self.cls_head(f).permute(0, 2, 3, 1).reshape(n, -1, 2))
+        return torch.cat(boxes, 1), torch.cat(logits, 1)
+
+
+def anchors(config: DetectorConfig) -> torch.Tensor:
+    """(A, 4) anchors as normalised (cx, cy, w, h), in the order the head emits them:
+    level by level, row-major over cells, then scale by aspect ratio within a cell."""
+    out = []
+    for stride, scales in zip(config.strides, config.anchor_scales, strict=True):
+        cells = math.ceil(config.image_size / stride)
+        centers = (torch.arange(cells, dtype=torch.float32) + 0.5) / cells
+        cy, cx = torch.meshgrid(centers, centers, indexing="ij")
+        shapes = []
+        for scale in scales:
+            for ratio in config.aspect_ratios:
+                shapes.append((scale * math.sqrt(ratio), scale / math.sqrt(ratio)))
+        wh = torch.tensor(shapes, dtype=torch.float32)  # (k, 2)
+        k = wh.shape[0]
+        grid = torch.stack([cx, cy], -1).reshape(-1, 1, 2).expand(-1, k, 2)
+        sizes = wh.reshape(1, k, 2).expand(grid.shape[0], k, 2)
+        out.append(torch.cat([grid, sizes], -1).reshape(-1, 4))
+    return torch.cat(out, 0)
+
+
+# --- box utilities (no torchvision) -------------------------------------------------
+
+
+def cxcywh_to_xyxy(boxes: torch.Tensor) -> torch.Tensor:
+    half = boxes[..., 2:] / 2
+    return torch.cat([boxes[..., :2] - half, boxes[..., :2] + half], -1)
+
+
+def xyxy_to_cxcywh(boxes: torch.Tensor) -> torch.Tensor:
+    return torch.cat([(boxes[..., :2] + boxes[..., 2:]) / 2, boxes[..., 2:] - boxes[..., :2]], -1)
+
+
+def box_iou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Pairwise IoU of (N, 4) and (M, 4) xyxy boxes -> (N, M)."""
+    area_a = (a[:, 2] - a[:, 0]).clamp(min=0) * (a[:, 3] - a[:, 1]).clamp(min=0)
+    area_b = (b[:, 2] - b[:, 0]).clamp(min=0) * (b[:, 3] - b[:, 1]).clamp(min=0)
+    lt = torch.maximum(a[:, None, :2], b[None, :, :2])
+    rb = torch.minimum(a[:, None, 2:], b[None, :, 2:])
+    inter = (rb - lt).clamp(min=0).prod(-1)
+    union = area_a[:, None] + area_b[None, :] - inter
+    return torch.where(union > 0, inter / union.clamp(min=1e-12), torch.zeros_like(inter))
+
+
+def encode(gt_cxcywh: torch.Tensor, anchor_cxcywh: torch.Tensor) -> torch.Tensor:
+    """Regression targets of matched ground-truth boxes relative to their anchors."""
+    centre = (gt_cxcywh[..., :2] - anchor_cxcywh[..., :2]) / (anchor_cxcywh[..., 2:]
+                                                              * CENTER_VARIANCE)
+    size = torch.log(gt_cxcywh[..., 2:].clamp(min=1e-6) / anchor_cxcywh[..., 2:]) / SIZE_VARIANCE
+    return torch.cat([centre, size], -1)
+
+
+def decode(offsets: torch.Tensor, anchor_cxcywh: torch.Tensor) -> torch.Tensor:
+    """Predicted offsets -> normalised (cx, cy, w, h) boxes."""
+    centre = anchor_cxcywh[..., :2] + offsets[..., :2] * CENTER_VARIANCE * anchor_cxcywh[..., 2:]
+    # clamp the exponent: an untrained head must not overflow to inf
+    size = anchor_cxcywh[..., 2:] * torch.exp((offsets[..., 2:] * SIZE_VARIANCE).clamp(max=4.0))
+    return torch.cat([centre, size], -1)
+
+
+def nms(boxes: torch.Tensor, scores: torch.Tensor, iou_threshold: float) -> torch.Tensor:
+    """Greedy non-maximum suppression of (N, 4) xyxy boxes: indices kept, best first."""
+    if boxes.numel() == 0:
+        return torch.zeros(0, dtype=torch.long)
+    order = torch.argsort(scores, descending=True)
+    overlaps = box_iou(boxes[order], boxes[order]) > iou_threshold
+    suppressed = torch.zeros(len(order), dtype=torch.bool)
+    keep = []
+    for i in range(len(order)):
+        if suppressed[i]:
+            continue
+        keep.append(i)
+        suppressed |= overlaps[i]
+    return order[torch.tensor(keep, dtype=torch.long)]

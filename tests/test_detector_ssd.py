@@ -1,0 +1,210 @@
+"""The ssd-objectness detector: it learns from generated scenes, checkpoints resume where
+they stopped, the plugin returns scored pixel boxes, NMS drops duplicates, AP50 is the
+VOC figure, and bad options or a missing checkpoint are refused clearly."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+import plugins.detector.ssd as ssd_plugin
+from orchestrator import cli
+from orchestrator.errors import PluginError
+from orchestrator.registry import PluginRegistry, Plugins
+from orchestrator.types import CameraFrame, CameraModel, Detection
+from plugins.detector.ssd import SSDObjectnessDetector
+from plugins.detector.ssd.metrics import average_precision
+from plugins.detector.ssd.model import (
+    DetectorConfig,
+    SSDObjectness,
+    anchors,
+    cxcywh_to_xyxy,
+    nms,
+)
+from plugins.detector.ssd.train import (
+    TrainOptions,
+    augment,
+    batch_targets,
+    detection_loss,
+    load_scenes,
+    match_anchors,
+    train,
+)
+from training.generate import generate
+
+SMALL = 128  # network input side for the tests: fast, and the anchors still fit
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("scenes")
+    generate(root, "train", 6, seed=1, image_size=256, progress=False)
+    (root / "val").symlink_to(root / "train", target_is_directory=True)
+    return root
+
+
+@pytest.fixture(scope="module")
+def trained(data_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    out = tmp_path_factory.mktemp("model") / "detector.pt"
+    train(TrainOptions(data=str(data_root), out=str(out), epochs=1, batch_size=3,
+                       image_size=SMALL, progress=False), log=lambda _: None)
+    yield out
+
+
+def test_loss_falls_when_overfitting_a_fixed_batch(data_root: Path) -> None:
+    scenes = load_scenes(data_root / "train", SMALL)
+    assert all(len(b) > 5 for b in scenes.boxes)  # every scene has objects to find
+    config = DetectorConfig(image_size=SMALL)
+    torch.manual_seed(0)
+    model = SSDObjectness(config)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    anchor_cxcywh = anchors(config)
+    images = scenes.images[:2].float() / 255.0
+    labels, targets = batch_targets(scenes.boxes[:2], anchor_cxcywh, cxcywh_to_xyxy(anchor_cxcywh))
+    losses = []
+    for _ in range(40):
+        offsets, logits = model(images)
+        loss, _, _ = detection_loss(offsets, logits, labels, targets)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(float(loss.detach()))
+    assert losses[-1] < 0.5 * losses[0], losses
+
+
+def test_every_box_gets_a_foreground_anchor_even_a_tiny_one() -> None:
+    config = DetectorConfig(image_size=SMALL)
+    anchor_cxcywh = anchors(config)
+    boxes = torch.tensor([[0.10, 0.10, 0.115, 0.12], [0.4, 0.4, 0.7, 0.6]])
+    labels, targets = match_anchors(cxcywh_to_xyxy(anchor_cxcywh), anchor_cxcywh, boxes)
+    assert (labels == 1).sum() >= 2
+    assert torch.isfinite(targets).all()
+
+
+def test_augmentation_moves_boxes_with_the_pixels() -> None:
+    image = torch.zeros(1, 3, 64, 64)
+    image[0, :, 8:20, 30:60] = 1.0  # a bright bar: x 30..60, y 8..20
+    box = [torch.tensor([[30 / 64, 8 / 64, 60 / 64, 20 / 64]])]
+    generator = torch.Generator().manual_seed(3)
+    seen = set()
+    for _ in range(12):
+        out, boxes = augment(image, box, generator)
+        x0, y0, x1, y1 = (boxes[0][0] * 64).round().int().tolist()
+        seen.add((x0, y0, x1, y1))
+        inside = out[0, :, y0:y1, x0:x1].mean()
+        mask = torch.ones(64, 64, dtype=torch.bool)
+        mask[y0:y1, x0:x1] = False
+        assert inside > out[0][:, mask].mean() + 0.3
+    assert len(seen) >= 4  # flips and quarter turns did happen
+
+
+def test_training_checkpoints_and_resume_continues_the_epoch_count(
+        data_root: Path, trained: Path, tmp_path: Path) -> None:
+    first = torch.load(trained, weights_only=False)
+    assert first["epoch"] == 1 and [h["epoch"] for h in first["history"]] == [1]
+    assert 0.0 <= first["history"][0]["val_ap50"] <= 1.0
+    out = tmp_path / "again.pt"
+    out.write_bytes(trained.read_bytes())
+    lines: list[str] = []
+    result = train(TrainOptions(data=str(data_root), out=str(out), epochs=2, batch_size=3,
+                                image_size=SMALL, resume=True, progress=False),
+                   log=lines.append)
+    assert result["epoch"] == 2
+    again = torch.load(out, weights_only=False)
+    assert [h["epoch"] for h in again["history"]] == [1, 2]
+    assert any("from epoch 2" in line for line in lines)
+    assert any(line.startswith("epoch 2/2: loss") and "val AP50" in line for line in lines)
+
+
+def _frame(data_root: Path) -> CameraFrame:
+    record = json.loads(next((data_root / "train").glob("train-*.json")).read_text())
+    bgr = cv2.imread(str(data_root / "train" / record["image"]))
+    height, width = bgr.shape[:2]
+    cam = record["camera"]
+    camera = CameraModel(width, height, tuple(cam["view_matrix"]),
+                         tuple(cam["projection_matrix"]), cam["near"], cam["far"])
+    return CameraFrame(rgb=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB),
+                       depth=np.ones((height, width), np.float32), camera=camera)
+
+
+def test_plugin_returns_sorted_pixel_boxes_inside_the_image(data_root: Path,
+                                                             trained: Path) -> None:
+    registry = PluginRegistry()
+    registry.add_provider(ssd_plugin, origin="tests")
+    plugins = Plugins()
+    plugins.install(registry.get("detector", "ssd-objectness", "plugins.detector"),
+                    {"checkpoint": str(trained), "score_threshold": 0.0, "max_detections": 7},
+                    "plugins.detector")
+    frame = _frame(data_root)
+    found = plugins.detector.detector_detect(frame=frame)
+    assert len(found) == 7  # threshold 0: the cap decides
+    assert all(isinstance(d, Detection) and d.truth_id is None for d in found)
+    scores = [d.score for d in found]
+    assert scores == sorted(scores, reverse=True) and all(0 <= s <= 1 for s in scores)
+    for d in found:
+        assert d.box.w > 0 and d.box.h > 0
+        assert 0 <= d.box.x and d.box.x + d.box.w <= 256 + 1e-3
+        assert 0 <= d.box.y and d.box.y + d.box.h <= 256 + 1e-3
+    # a frame of another size gets boxes in its own pixels
+    big = CameraFrame(rgb=cv2.resize(frame.rgb, (512, 512)), depth=frame.depth,
+                      camera=frame.camera)
+    wide = SSDObjectnessDetector({"checkpoint": str(trained), "score_threshold": 0.0,
+                                  "max_detections": 7}).detector_detect(frame=big)
+    assert max(d.box.x + d.box.w for d in wide) > 256
+
+
+def test_nms_keeps_the_best_of_overlapping_boxes() -> None:
+    boxes = torch.tensor([[0.0, 0.0, 10.0, 10.0], [20.0, 20.0, 30.0, 30.0],
+                          [1.0, 1.0, 11.0, 11.0], [0.0, 0.0, 10.0, 30.0]])
+    scores = torch.tensor([0.8, 0.7, 0.9, 0.6])
+    # box 2 beats its duplicate 0 (IoU 0.68); box 3 overlaps 2 by only 0.29
+    assert nms(boxes, scores, 0.45).tolist() == [2, 1, 3]
+    assert nms(boxes, scores, 0.2).tolist() == [2, 1]
+
+
+def test_ap50_matches_the_hand_computed_example() -> None:
+    truths = [[[0, 0, 10, 10], [20, 0, 10, 10]], [[0, 0, 10, 10]]]
+    detections = [
+        [([0, 0, 10, 10], 0.9),     # hit
+         ([1, 0, 10, 10], 0.8),     # the same object again (IoU 0.82): a false positive
+         ([50, 50, 10, 10], 0.7)],  # nothing there
+        [([0, 0, 10, 10], 0.6)],    # hit; the second object of frame 0 is never found
+    ]
+    # ranked: TP FP FP TP -> recall 1/3 1/3 1/3 2/3, precision 1 .5 .33 .5;
+    # envelope 1 .5 .5 .5 -> AP = 1/3 * 1 + 1/3 * 0.5
+    assert average_precision(detections, truths) == pytest.approx(0.5, abs=1e-12)
+    assert average_precision([[(b, 1.0) for b in t] for t in truths], truths) == 1.0
+    assert average_precision([[], []], truths) == 0.0
+
+
+def test_a_missing_checkpoint_says_how_to_train_one(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="no checkpoint at .*nope.pt.*saypick train detector"):
+        SSDObjectnessDetector({"checkpoint": str(tmp_path / "nope.pt")})
+    registry = PluginRegistry()
+    registry.add_provider(ssd_plugin, origin="tests")
+    with pytest.raises(PluginError, match="ssd-objectness.*saypick train detector"):
+        Plugins().install(registry.get("detector", "ssd-objectness", "plugins.detector"),
+                          {"checkpoint": str(tmp_path / "nope.pt")}, "plugins.detector")
+
+
+def test_unknown_or_bad_options_are_refused(trained: Path) -> None:
+    with pytest.raises(ValueError, match="unknown option 'threshold'.*allowed: checkpoint, "
+                                         "max_detections, nms_iou, score_threshold"):
+        SSDObjectnessDetector({"threshold": 0.5})
+    with pytest.raises(ValueError, match="'nms_iou' must be a number in"):
+        SSDObjectnessDetector({"checkpoint": str(trained), "nms_iou": 1.5})
+
+
+def test_train_command_refuses_a_folder_without_scenes(tmp_path: Path,
+                                                       capsys: pytest.CaptureFixture) -> None:
+    code = cli.main(["train", "detector", "--data", str(tmp_path), "--out",
+                     str(tmp_path / "d.pt"), "--quiet"])
+    assert code == cli.EXIT_INPUT
+    assert "saypick data generate" in capsys.readouterr().err
+    assert not (tmp_path / "d.pt").exists()
