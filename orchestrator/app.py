@@ -16,6 +16,7 @@ import numpy as np
 
 from orchestrator.config import Config
 from orchestrator.context import Events, Inbox, Instruction, Result, TaskContext
+from orchestrator.errors import SaypickError
 from orchestrator.hookspecs import KINDS
 from orchestrator.machine import TaskMachine, structure
 from orchestrator.registry import PluginRegistry, Plugins
@@ -132,7 +133,14 @@ class Runner:
             self.ctx.inbox.put(Instruction(Utterance(message.text)))
 
     def load_scenario(self, scenario: Scenario) -> None:
-        self.plugins.robot.robot_load_scenario(scenario=scenario)
+        try:
+            self.plugins.robot.robot_load_scenario(scenario=scenario)
+        except SaypickError:
+            raise
+        except Exception as exc:  # the file was valid, but this robot cannot build it
+            raise SaypickError(
+                f"{scenario.source}: the robot could not build the scene: {exc}"
+            ) from exc
 
     def serve_answers(self) -> None:
         self.ctx.answers_from_bus = queue.Queue()

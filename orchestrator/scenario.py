@@ -36,7 +36,7 @@ _OBJECT_KEYS = {"id", "shape", "size", "scale", "color", "box", "at", "yaw", "po
 _INSTRUCTION_KEYS = {"text", "target", "destination", "answers"}
 _NAME_RE = re.compile(r"^[a-z0-9-]+$")
 _ID_RE = re.compile(r"^[a-z0-9_]+$")
-_UNKNOWN_RE = re.compile(r"^unknown:(\d{3,4})$")
+_UNKNOWN_RE = re.compile(r"^unknown:(\d{3})$")  # random_urdfs/000 ... 999
 
 
 class _Checker:
@@ -166,7 +166,8 @@ def _parse_object(check: _Checker, node: yaml.Node) -> ObjectSpec:
     else:
         raise check.fail(
             fields["shape"],
-            f"unknown shape '{shape}' (box, cylinder, sphere, mesh:NAME or unknown:NNN)",
+            f"unknown shape '{shape}' (box, cylinder, sphere, mesh:NAME or unknown:NNN, "
+            "NNN three digits 000-999)",
         )
 
     color: tuple[str, ...] | None = None

@@ -79,6 +79,7 @@ def test_shipped_examples_are_valid() -> None:
         ("color: red", "color: mauve", "unknown colour 'mauve'", 8),
         ("shape: mesh:duck", "shape: mesh:dragon", "unknown mesh 'dragon'", 12),
         ("shape: cylinder", "shape: pyramid", "unknown shape 'pyramid'", 6),
+        ("shape: mesh:duck", "shape: unknown:1234", "unknown shape 'unknown:1234'", 12),
         ("format: 1", "format: 2", "format must be 1", 1),
     ],
 )
