@@ -624,3 +624,51 @@ def test_plan_executes_on_the_pybullet_backend():
     finally:
         planner.close()
         robot.robot_close()
+
+
+def test_a_leaning_top_is_picked_with_the_cup_tilted_along_its_normal():
+    # A flat box with one end on a block leans about 20 degrees: a cup pointing down would
+    # touch the high side with its body and leave the low side of the lip beyond reach.
+    scenario = Scenario(
+        name="leaning-board",
+        seed=3,
+        objects=(
+            ObjectSpec("block", "box", (0.04, 0.10, 0.05), 1.0, ("blue",), "bl", (0.2, 0.0)),
+            ObjectSpec("board", "box", (0.20, 0.12, 0.02), 1.0, ("red",), "bl", (0.0, 0.0)),
+        ),
+        instructions=(),
+    )
+    robot = PyBulletRobot({})
+    planner = OmplPlanner({"seed": 1})
+    try:
+        robot.robot_load_scenario(scenario=scenario)
+        frame = robot.robot_capture()
+        labels = frame.truth.labels == frame.truth.object_ids.index("board")
+        rows, cols = np.nonzero(labels)
+        box = BBox(cols.min(), rows.min(), cols.max() - cols.min() + 1, rows.max() - rows.min() + 1)
+        request = PlanRequest(
+            description=robot.robot_describe(),
+            frame=frame,
+            target=Detection(box, 1.0),
+            destination="tr",
+            start=robot.robot_joint_positions(),
+        )
+        plan = planner.planner_plan(request=request)
+        tool_z = np.asarray(pb.getMatrixFromQuaternion(plan.pick_pose.orientation)).reshape(3, 3)
+        lean = math.degrees(math.acos(-tool_z[2, 2]))
+        assert 12.0 < lean <= 35.5
+        cancel = CancelToken()
+        for trajectory in plan.pick:
+            assert robot.robot_execute(trajectory=trajectory, cancel=cancel)
+        robot.robot_set_vacuum(on=True)
+        robot.robot_wait(seconds=0.5)
+        assert robot.robot_pressure().kpa < -30  # sealed on the leaning top
+        for trajectory in (*plan.lift, *plan.place):
+            assert robot.robot_execute(trajectory=trajectory, cancel=cancel)
+        robot.robot_set_vacuum(on=False)
+        robot.robot_wait(seconds=0.5)
+        where = {o.id: o.box for o in robot.robot_objects()}
+        assert where == {"block": "bl", "board": "tr"}
+    finally:
+        planner.close()
+        robot.robot_close()

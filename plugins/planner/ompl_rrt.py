@@ -62,10 +62,12 @@ DEFAULT_OPTIONS: dict[str, float | int] = {
     "edge_margin_m": 0.003,  # flat ring kept around the cup, away from edges
     # steepest surface under the cup's lip that still seals; by default the robot's
     "max_tilt_deg": 30.0,
+    # the cup may lean toward a tilted surface's normal by up to this much (0: always down)
+    "max_cup_tilt_deg": 35.0,
     "wall_clearance_m": 0.02,  # gap kept between the released object and the box walls
     "heightmap_cell_m": 0.01,  # cell size of the clutter height map
 }
-_NON_NEGATIVE = {"seed", "overtravel_m", "edge_margin_m", "wall_clearance_m"}
+_NON_NEGATIVE = {"seed", "overtravel_m", "edge_margin_m", "wall_clearance_m", "max_cup_tilt_deg"}
 
 _IK_POSITION_TOL = 1e-3  # m
 _IK_ANGLE_TOL = 0.01  # rad
@@ -136,12 +138,14 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     )
 
 
-def _down_rotation(x_hint: np.ndarray) -> np.ndarray:
-    """A tool rotation with z along world -z and x as close as possible to `x_hint`."""
-    z = np.array([0.0, 0.0, -1.0])
-    x = np.array([x_hint[0], x_hint[1], 0.0])
+def _tool_rotation(z_axis: np.ndarray, x_hint: np.ndarray) -> np.ndarray:
+    """A tool rotation with z along `z_axis` and x as close as possible to `x_hint`."""
+    z = np.asarray(z_axis, dtype=float) / np.linalg.norm(z_axis)
+    x = np.asarray(x_hint, dtype=float) - z * float(np.dot(x_hint, z))
     if np.linalg.norm(x) < 1e-6:
-        x = np.array([1.0, 0.0, 0.0])
+        x = np.array([1.0, 0.0, 0.0]) - z * z[0]
+        if np.linalg.norm(x) < 1e-6:
+            x = np.array([0.0, 1.0, 0.0]) - z * z[1]
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     return np.column_stack([x, y, z])
@@ -305,6 +309,7 @@ def _clutter_boxes(grid: _HeightMap, heights: np.ndarray) -> list[tuple[np.ndarr
 @dataclass
 class _Target:
     pick_point: np.ndarray  # cup face on the top surface
+    axis: np.ndarray  # unit vector out of the surface: the cup points along minus it
     height: float  # estimated object height
     footprint_lo: np.ndarray  # world xy of the seen top part of the object
     footprint_hi: np.ndarray
@@ -366,9 +371,104 @@ _SMOOTH_M = 0.003  # depth is smoothed over this scale before the surface normal
 class _Patch:
     row: int
     col: int
-    surface_z: float  # where the cup meets the surface first
+    contact: float  # how far along `axis` above the seen surface the cup meets it first
     seal: float  # predicted seal badness: <= 1 seals (worst of gap / compliance, tilt / limit)
     reason: str  # what limits the seal there
+    axis: np.ndarray  # approach axis, out of the surface (world +z for a cup pointing down)
+
+
+_CUP_TILT_STEP_DEG = 5.0  # cup directions are quantised to this many degrees
+_LEAN_GAIN = 0.1  # seal badness a leaning cup must gain over a vertical one to be chosen
+
+
+def _cup_directions(
+    normals: np.ndarray, mask: np.ndarray, max_cup_tilt_deg: float
+) -> tuple[np.ndarray, dict[int, np.ndarray]]:
+    """Per pixel, the id of the cup axis nearest its surface normal clamped to
+    `max_cup_tilt_deg` from vertical (0: vertical), and each id's unit axis.
+
+    Axes lie on rings `_CUP_TILT_STEP_DEG` apart in tilt, with about as many degrees between
+    neighbours on a ring, so nearby pixels share an axis and each is evaluated once.
+    """
+    tilt = np.degrees(np.arccos(np.clip(normals[..., 2], -1.0, 1.0)))
+    tilt = np.minimum(tilt, max_cup_tilt_deg)
+    ring = np.rint(tilt / _CUP_TILT_STEP_DEG).astype(int)
+    ring = np.minimum(ring, int(max_cup_tilt_deg // _CUP_TILT_STEP_DEG))
+    per_ring = np.maximum(1, np.rint(2.0 * math.pi * ring).astype(int))
+    azimuth = np.arctan2(normals[..., 1], normals[..., 0]) % (2.0 * math.pi)
+    slot = np.rint(azimuth / (2.0 * math.pi) * per_ring).astype(int) % per_ring
+    ids = np.where(mask & (ring > 0), ring * 1000 + slot, 0)
+    axes: dict[int, np.ndarray] = {}
+    for key in np.unique(ids):
+        k, j = divmod(int(key), 1000)
+        t = math.radians(k * _CUP_TILT_STEP_DEG)
+        a = 2.0 * math.pi * j / max(1, round(2.0 * math.pi * k))
+        axes[int(key)] = np.array(
+            [math.sin(t) * math.cos(a), math.sin(t) * math.sin(a), math.cos(t)]
+        )
+    return ids, axes
+
+
+def _seal_along(
+    axis: np.ndarray,
+    raw_z: np.ndarray,
+    raw_valid: np.ndarray,
+    smooth: np.ndarray,
+    normals: np.ndarray,
+    mask: np.ndarray,
+    metres_per_px: float,
+    cup_radius: float,
+    body_radius: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The seal predicted at every pixel for a cup approaching along -`axis`.
+
+    Heights are measured along `axis` and the cup's body and lip are circles in the plane
+    across it, seen from above as ellipses. Returns whether the whole lip is on the target,
+    the worst lip gap below the first contact (m), the steepest surface under the lip
+    relative to the axis (degrees), the first contact's height along the axis and the
+    seen surface's.
+    """
+    h, w = raw_z.shape
+    rows_i, cols_i = np.indices((h, w))
+    # World x is image right, world y image up.
+    across = axis[0] * cols_i * metres_per_px - axis[1] * rows_i * metres_per_px
+    raw_s = across + axis[2] * raw_z
+    smooth_s = across + axis[2] * smooth
+    vertical = axis[2] > 1.0 - 1e-9
+    body_px = max(1, int(math.ceil(body_radius / metres_per_px)))
+    if vertical:
+        body = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * body_px + 1, 2 * body_px + 1))
+    else:
+        dr, dc = np.mgrid[-body_px : body_px + 1, -body_px : body_px + 1]
+        dx, dy = dc * metres_per_px, -dr * metres_per_px
+        dz = -(axis[0] * dx + axis[1] * dy) / axis[2]  # the offset lies across the axis
+        body = (dx * dx + dy * dy + dz * dz <= (body_radius + 0.5 * metres_per_px) ** 2)
+        body = body.astype(np.uint8)
+    first_contact = cv2.dilate(np.where(raw_valid, raw_s, -1e3).astype(np.float32), body)
+    facing = np.degrees(np.arccos(np.clip(normals @ axis, -1.0, 1.0)))
+    rot = _tool_rotation(axis, np.array([1.0, 0.0, 0.0]))
+    lip_px = cup_radius / metres_per_px
+    pad = int(math.ceil(lip_px)) + 1
+    mask_p = np.pad(mask, pad, constant_values=False)
+    smooth_p = np.pad(smooth_s, pad, constant_values=-1e3)
+    facing_p = np.pad(facing, pad, constant_values=90.0)
+    on_target = mask.copy()
+    worst_gap = first_contact - smooth_s
+    worst_tilt = facing.copy()
+    for angle in np.linspace(0.0, 2.0 * math.pi, _RIM_SAMPLES, endpoint=False):
+        if vertical:
+            dr = int(round(lip_px * math.sin(angle)))
+            dc = int(round(lip_px * math.cos(angle)))
+        else:
+            offset = cup_radius * (math.cos(angle) * rot[:, 0] + math.sin(angle) * rot[:, 1])
+            dr = int(round(-offset[1] / metres_per_px))
+            dc = int(round(offset[0] / metres_per_px))
+        rows = slice(pad + dr, pad + dr + h)
+        cols = slice(pad + dc, pad + dc + w)
+        on_target &= mask_p[rows, cols]
+        worst_gap = np.maximum(worst_gap, first_contact - smooth_p[rows, cols])
+        worst_tilt = np.maximum(worst_tilt, facing_p[rows, cols])
+    return on_target, worst_gap, worst_tilt, first_contact, raw_s
 
 
 def _choose_patch(
@@ -381,14 +481,17 @@ def _choose_patch(
     body_radius: float,
     compliance: float,
     max_tilt_deg: float,
+    max_cup_tilt_deg: float = 0.0,
 ) -> _Patch | None:
-    """The best place for the cup on the target's seen surface, or None when no place has
-    the whole lip on the target.
+    """The best place and direction for the cup on the target's seen surface, or None when
+    no place has the whole lip on the target.
 
     The seal is predicted as the cup will meet the surface: the guarded approach stops where
     the cup's face first touches anything under its body (`body_radius`), neighbours
     included; from there the lip must reach every point of its circle within the bellows'
-    `compliance`, on a surface no steeper than `max_tilt_deg`, all on the target. Among the
+    `compliance`, on a surface no steeper than `max_tilt_deg` relative to the cup, all on
+    the target. The cup points straight down, or along minus the smoothed surface normal
+    (at most `max_cup_tilt_deg` from vertical) where that predicts a better seal. Among the
     places predicted to seal, the best keeps the largest seal margin, stays away from the
     target's edges and near its middle; when none is predicted to seal, the least bad one
     is returned and the pressure check decides.
@@ -402,34 +505,44 @@ def _choose_patch(
     sigma = max(0.8, _SMOOTH_M / metres_per_px)
     weight = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), sigma)
     summed = cv2.GaussianBlur(np.where(mask, crop_z, 0.0).astype(np.float32), (0, 0), sigma)
-    smooth = summed / np.maximum(weight, 1e-6)
-    grad_y, grad_x = np.gradient(smooth.astype(float), metres_per_px)
-    tilt = np.degrees(np.arctan(np.hypot(grad_x, grad_y)))
-    # The first contact: the highest thing under the cup's body, whatever it belongs to.
-    body_px = max(1, int(math.ceil(body_radius / metres_per_px)))
-    body = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * body_px + 1, 2 * body_px + 1))
-    first_contact = cv2.dilate(np.where(crop_valid, crop_z, -1e3).astype(np.float32), body)
-    lip_px = cup_radius / metres_per_px
-    pad = int(math.ceil(lip_px)) + 1
-    mask_p = np.pad(mask, pad, constant_values=False)
-    smooth_p = np.pad(smooth, pad, constant_values=-1e3)
-    tilt_p = np.pad(tilt, pad, constant_values=90.0)
-    on_target = mask.copy()
-    worst_gap = first_contact - smooth
-    worst_tilt = tilt.copy()
-    for angle in np.linspace(0.0, 2.0 * math.pi, _RIM_SAMPLES, endpoint=False):
-        dr = int(round(lip_px * math.sin(angle)))
-        dc = int(round(lip_px * math.cos(angle)))
-        rows = slice(pad + dr, pad + dr + h)
-        cols = slice(pad + dc, pad + dc + w)
-        on_target &= mask_p[rows, cols]
-        worst_gap = np.maximum(worst_gap, first_contact - smooth_p[rows, cols])
-        worst_tilt = np.maximum(worst_tilt, tilt_p[rows, cols])
+    smooth = (summed / np.maximum(weight, 1e-6)).astype(float)
+    grad_y, grad_x = np.gradient(smooth, metres_per_px)
+    # Rows run down the image, world y up it.
+    normals = np.stack([-grad_x, grad_y, np.ones_like(smooth)], axis=-1)
+    normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+
+    def evaluate(axis: np.ndarray) -> tuple[np.ndarray, ...]:
+        on, gap, tilt, first, seen = _seal_along(
+            axis, crop_z, crop_valid, smooth, normals, mask, metres_per_px, cup_radius,
+            body_radius,
+        )
+        return on, gap / compliance, tilt / max_tilt_deg, first - seen
+
+    up = np.array([0.0, 0.0, 1.0])
+    on_target, gap_share, tilt_share, contact = evaluate(up)
+    seal = np.maximum(gap_share, tilt_share)
+    axis_id = np.zeros((h, w), dtype=int)
+    axes = {0: up}
+    if max_cup_tilt_deg > 0.0:
+        ids, axes = _cup_directions(normals, mask, max_cup_tilt_deg)
+        axes[0] = up
+        for key, axis in axes.items():
+            if key == 0:
+                continue
+            on, gap_t, tilt_t, contact_t = evaluate(axis)
+            seal_t = np.maximum(gap_t, tilt_t)
+            # Leaning costs reach and clearance: only where it seals clearly better.
+            better = (ids == key) & on & (
+                ~on_target | (seal_t + _LEAN_GAIN < seal)
+            )
+            on_target = np.where(better, True, on_target)
+            seal = np.where(better, seal_t, seal)
+            gap_share = np.where(better, gap_t, gap_share)
+            tilt_share = np.where(better, tilt_t, tilt_share)
+            contact = np.where(better, contact_t, contact)
+            axis_id = np.where(better, key, axis_id)
     if not on_target.any():
         return None
-    gap_share = worst_gap / compliance
-    tilt_share = worst_tilt / max_tilt_deg
-    seal = np.maximum(gap_share, tilt_share)
     # Room between the lip and the target's edge, and distance from its middle, in metres.
     inside = cv2.distanceTransform(np.pad(mask, 1).astype(np.uint8), cv2.DIST_L2, 5)[1:-1, 1:-1]
     edge_room = inside * metres_per_px - cup_radius
@@ -447,7 +560,10 @@ def _choose_patch(
         cost = np.where(on_target, seal + 0.1 * np.clip(off_centre / 0.05, 0.0, 2.0), np.inf)
     r, c = np.unravel_index(int(np.argmin(cost)), cost.shape)
     reason = "lip gap" if gap_share[r, c] >= tilt_share[r, c] else "surface tilt"
-    return _Patch(int(r), int(c), float(first_contact[r, c]), float(seal[r, c]), reason)
+    return _Patch(
+        int(r), int(c), float(contact[r, c]), float(seal[r, c]), reason,
+        axes[int(axis_id[r, c])].copy(),
+    )
 
 
 def _find_target(
@@ -499,6 +615,7 @@ def _find_target(
         body_radius,
         float(options["flat_tolerance_m"]),
         float(options["max_tilt_deg"]),
+        float(options["max_cup_tilt_deg"]),
     )
     if patch is None:
         raise PlanningFailed(
@@ -506,9 +623,9 @@ def _find_target(
             f"whole lip (radius {cup_radius * 1000:.0f} mm) on the target's seen surface"
         )
     r, c = patch.row, patch.col
-    surface_z = patch.surface_z
-    pick = points[cy0 + r, cx0 + c].copy()
-    pick[2] = surface_z
+    # The cup face's centre at the first contact, on the approach axis through the patch.
+    pick = points[cy0 + r, cx0 + c] + patch.contact * patch.axis
+    surface_z = float(pick[2])
 
     # What the object stands on: the lowest surfaces just around and inside its box.
     ring = np.zeros(valid.shape, dtype=bool)
@@ -527,11 +644,15 @@ def _find_target(
     # The object's cells, rim included, are cleared from the map once it is lifted.
     # (Not what stands higher next to it, or leans over it.)
     rim = cv2.dilate(target_px.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
-    rim &= in_box & crop_valid & (crop_z <= surface_z + options["flat_tolerance_m"])
+    # A leaning cup's face is lower than the high side of the surface it sits on.
+    lean_rise = cup_radius * math.sqrt(max(0.0, 1.0 - float(patch.axis[2]) ** 2))
+    rim &= in_box & crop_valid & (
+        crop_z <= surface_z + lean_rise + options["flat_tolerance_m"]
+    )
     rim_xy = crop_pts[rim][:, :2]
     mask = np.zeros(grid.seen.shape, dtype=bool)
     mask[grid.cell_of(rim_xy[:, 0], rim_xy[:, 1])] = True
-    return _Target(pick, height, footprint_lo, footprint_hi, np.nonzero(mask), base_z)
+    return _Target(pick, patch.axis, height, footprint_lo, footprint_hi, np.nonzero(mask), base_z)
 
 
 def _place_spot(
@@ -989,6 +1110,7 @@ class OmplPlanner:
     def __init__(self, options: dict | None = None) -> None:
         self.options = _check_options(options or {})
         self._given = set(options or {})
+        self._leaned = False  # the last plan's cup leant toward the surface normal
         self._world: _World | None = None
         # OMPL logs every query by default; PlanningFailed says what matters.
         ou.setLogLevel(ou.LOG_NONE)
@@ -1014,6 +1136,18 @@ class OmplPlanner:
                            ("max_tilt_deg", model.cup_max_tilt_deg)):
             if key not in self._given:
                 opt[key] = value
+        try:
+            return self._plan(request, opt)
+        except PlanningFailed:
+            if not self._leaned:
+                raise
+        # A leaning cup could not get there: the cup pointing down may.
+        return self._plan(request, {**opt, "max_cup_tilt_deg": 0.0})
+
+    def _plan(self, request: PlanRequest, opt: dict[str, float | int]) -> PickPlacePlan:
+        desc = request.description
+        model = desc.robot
+        self._leaned = False
         try:
             dest = desc.bin(request.destination)
         except KeyError:
@@ -1045,6 +1179,10 @@ class OmplPlanner:
         points, valid = _deproject(request.frame)
         grid = _height_map(desc, points, valid, float(opt["heightmap_cell_m"]))
         target = _find_target(request, points, valid, grid, opt)
+        axis = target.axis
+        self._leaned = bool(axis[2] < 1.0 - 1e-9)
+        # Heights along a leaning axis rise by only this share of their length.
+        rise = float(axis[2])
         cleared = grid.seen.copy()
         cleared[target.cells] = np.maximum(grid.static[target.cells], target.base_z)
 
@@ -1079,16 +1217,18 @@ class OmplPlanner:
         )
         world.set_held(half)
 
-        # Pick: cup straight down on the patch, yaw free. The pre-grasp rises above anything
-        # tall right beside the cup's way down; the lift raises the object's bottom the
-        # approach height above its old top, and clear of what stands around it.
+        # Pick: cup along the patch's axis (straight down on a flat top), yaw free. The
+        # pre-grasp rises above anything tall right beside the cup's way down; the lift
+        # raises the object's bottom the approach height above its old top, and clear of
+        # what stands around it (heights above are vertical, the lines follow the axis).
         cup_reach = model.cup_radius + margin + grid.cell
         xs, ys = grid.centers()
         beside = np.hypot(xs - target.pick_point[0], ys - target.pick_point[1]) <= cup_reach
         approach = float(opt["approach_height_m"])
         pre_grasp = max(
             approach,
-            float(grid.seen[beside].max(initial=-np.inf)) + margin + 0.01 - target.pick_point[2],
+            (float(grid.seen[beside].max(initial=-np.inf)) + margin + 0.01 - target.pick_point[2])
+            / rise,
         )
         # The approach may sink into the object, never into what it rests on.
         over = min(float(opt["overtravel_m"]), max(0.0, pick[2] - target.base_z - 0.003))
@@ -1097,10 +1237,11 @@ class OmplPlanner:
         lo_iy, lo_ix = grid.cell_of(*(target.footprint_lo - reach_out))
         hi_iy, hi_ix = grid.cell_of(*(target.footprint_hi + reach_out))
         around = float(cleared[lo_iy : hi_iy + 1, lo_ix : hi_ix + 1].max())
-        lift = max(approach, around + margin + 0.02 - pick[2]) + h
+        lift = (max(approach, around + margin + 0.02 - pick[2]) + h) / rise
         pick_col, pick_rot = self._best_column(
             "pick",
             pick,
+            axis=axis,
             bottom=-over,
             top=max(lift, pre_grasp),
             checks=[
@@ -1128,7 +1269,12 @@ class OmplPlanner:
             )
         )
         spot, pile_top = _place_spot(grid, cleared, dest, reach, float(opt["wall_clearance_m"]))
-        release = np.array([spot[0], spot[1], pile_top + h + float(opt["release_height_m"])])
+        # An object picked with a leaning cup hangs tilted under the upright one: its low
+        # side reaches further down.
+        hang = reach * math.sqrt(max(0.0, 1.0 - rise * rise))
+        release = np.array(
+            [spot[0], spot[1], pile_top + h + hang + float(opt["release_height_m"])]
+        )
         world.add_boxes(
             "placed object",
             [
@@ -1196,8 +1342,10 @@ class OmplPlanner:
         rng: np.random.Generator,
         step: float,
         grip: Callable[[np.ndarray], None] | None = None,
+        axis: np.ndarray | None = None,
     ) -> tuple[_Column, np.ndarray]:
-        """The best reachable vertical line through `point` (tool down), over several yaws.
+        """The best reachable straight line through `point` along `axis` (world +z unless
+        given), the tool pointing along minus it, over several yaws.
 
         `checks` are (height above point, obstacles, margin, carrying) for the configurations
         the RRT queries start or end at; the line itself is checked with `line_check`.
@@ -1207,7 +1355,8 @@ class OmplPlanner:
         seeds = list(seeds) + [
             rng.uniform(world.lower, world.upper) for _ in range(_IK_SEEDS - len(seeds))
         ]
-        down = _down_rotation(np.array([1.0, 0.0, 0.0]))
+        axis = np.array([0.0, 0.0, 1.0]) if axis is None else np.asarray(axis, dtype=float)
+        down = _tool_rotation(-axis, np.array([1.0, 0.0, 0.0]))
         heights = np.unique(
             np.concatenate(
                 [np.arange(bottom, top, step), [bottom, 0.0, top], [c[0] for c in checks]]
@@ -1225,14 +1374,14 @@ class OmplPlanner:
                     best_residual = (err, angle)
                 continue
             _, rot = world.tool_pose(q0)
-            rot = _down_rotation(rot[:, 0])
+            rot = _tool_rotation(-axis, rot[:, 0])
             qs: dict[int, np.ndarray] = {base_index: q0}
             failed = None
             for direction in (1, -1):
                 prev = q0
                 k = base_index + direction
                 while 0 <= k < len(heights) and failed is None:
-                    goal = point + np.array([0.0, 0.0, heights[k]])
+                    goal = point + axis * heights[k]
                     q, err, angle = world.ik(goal, rot, False, prev, iterations=60)
                     if err > 2 * _IK_POSITION_TOL or angle > 2 * _IK_ANGLE_TOL:
                         failed = f"the line leaves the reach {heights[k] * 100:+.0f} cm from it"
@@ -1273,7 +1422,8 @@ class OmplPlanner:
         if best is None:
             if not reasons:
                 raise PlanningFailed(
-                    f"the {what} pose {where} is unreachable with the cup pointing down: "
+                    f"the {what} pose {where} is unreachable with the cup pointing "
+                    f"{'down' if axis[2] > 1.0 - 1e-9 else 'along the surface normal'}: "
                     f"best IK residual {best_residual[0]:.3f} m, {best_residual[1]:.2f} rad"
                 )
             common = max(set(reasons), key=reasons.count)
