@@ -222,8 +222,7 @@ class TaskContext:
         """Run a trajectory from the robot's current joints, skipping the waypoints it is
         already past (a guarded approach stops early; the lift must not push down first)."""
         here = self.joints()
-        distances = np.linalg.norm(trajectory.waypoints - here[None, :], axis=1)
-        rest = trajectory.waypoints[int(np.argmin(distances)) + 1 :]
+        rest = trajectory.waypoints[_nearest_waypoint(trajectory, here) + 1 :]
         waypoints = np.vstack([here[None, :], rest])
         return self.execute(Trajectory(trajectory.name, waypoints, trajectory.linear))
 
@@ -237,7 +236,11 @@ class TaskContext:
 
 def _executed_part(trajectory: Trajectory, joints: np.ndarray) -> Trajectory:
     """The stretch of a trajectory up to where the robot stopped (its nearest waypoint)."""
-    distances = np.linalg.norm(trajectory.waypoints - joints[None, :], axis=1)
-    stop = int(np.argmin(distances))
+    stop = _nearest_waypoint(trajectory, joints)
     waypoints = np.vstack([trajectory.waypoints[: stop + 1], joints[None, :]])
     return Trajectory(trajectory.name, waypoints, trajectory.linear)
+
+
+def _nearest_waypoint(trajectory: Trajectory, joints: np.ndarray) -> int:
+    """Index of the waypoint closest to `joints`: where the robot is along the path."""
+    return int(np.argmin(np.linalg.norm(trajectory.waypoints - joints[None, :], axis=1)))

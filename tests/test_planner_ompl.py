@@ -594,28 +594,9 @@ def test_plan_executes_on_the_pybullet_backend():
     planner = OmplPlanner({"seed": 1})
     try:
         robot.robot_load_scenario(scenario=scenario)
-        frame = robot.robot_capture()
-        labels = frame.truth.labels == frame.truth.object_ids.index("carton")
-        rows, cols = np.nonzero(labels)
-        box = BBox(cols.min(), rows.min(), cols.max() - cols.min() + 1, rows.max() - rows.min() + 1)
-        request = PlanRequest(
-            description=robot.robot_describe(),
-            frame=frame,
-            target=Detection(box, 1.0),
-            destination="tr",
-            start=robot.robot_joint_positions(),
-        )
-        plan = planner.planner_plan(request=request)
+        plan = planner.planner_plan(request=truth_request(robot, "carton", "tr"))
         cancel = CancelToken()
-        for trajectory in plan.pick:
-            assert robot.robot_execute(trajectory=trajectory, cancel=cancel)
-        robot.robot_set_vacuum(on=True)
-        robot.robot_wait(seconds=0.5)
-        assert robot.robot_pressure().kpa < -30  # sealed on the carton's top
-        for trajectory in (*plan.lift, *plan.place):
-            assert robot.robot_execute(trajectory=trajectory, cancel=cancel)
-        robot.robot_set_vacuum(on=False)
-        robot.robot_wait(seconds=0.5)
+        carry_and_release(robot, plan, cancel)  # sealed on the carton's top
         for trajectory in plan.retreat:
             assert robot.robot_execute(trajectory=trajectory, cancel=cancel)
         where = {o.id: o.box for o in robot.robot_objects()}
@@ -642,33 +623,40 @@ def test_a_leaning_top_is_picked_with_the_cup_tilted_along_its_normal():
     planner = OmplPlanner({"seed": 1})
     try:
         robot.robot_load_scenario(scenario=scenario)
-        frame = robot.robot_capture()
-        labels = frame.truth.labels == frame.truth.object_ids.index("board")
-        rows, cols = np.nonzero(labels)
-        box = BBox(cols.min(), rows.min(), cols.max() - cols.min() + 1, rows.max() - rows.min() + 1)
-        request = PlanRequest(
-            description=robot.robot_describe(),
-            frame=frame,
-            target=Detection(box, 1.0),
-            destination="tr",
-            start=robot.robot_joint_positions(),
-        )
-        plan = planner.planner_plan(request=request)
+        plan = planner.planner_plan(request=truth_request(robot, "board", "tr"))
         tool_z = np.asarray(pb.getMatrixFromQuaternion(plan.pick_pose.orientation)).reshape(3, 3)
         lean = math.degrees(math.acos(-tool_z[2, 2]))
         assert 12.0 < lean <= 35.5
-        cancel = CancelToken()
-        for trajectory in plan.pick:
-            assert robot.robot_execute(trajectory=trajectory, cancel=cancel)
-        robot.robot_set_vacuum(on=True)
-        robot.robot_wait(seconds=0.5)
-        assert robot.robot_pressure().kpa < -30  # sealed on the leaning top
-        for trajectory in (*plan.lift, *plan.place):
-            assert robot.robot_execute(trajectory=trajectory, cancel=cancel)
-        robot.robot_set_vacuum(on=False)
-        robot.robot_wait(seconds=0.5)
+        carry_and_release(robot, plan, CancelToken())  # sealed on the leaning top
         where = {o.id: o.box for o in robot.robot_objects()}
         assert where == {"block": "bl", "board": "tr"}
     finally:
         planner.close()
         robot.robot_close()
+
+
+def truth_request(robot, object_id: str, destination: str) -> PlanRequest:  # type: ignore[no-untyped-def]
+    """A plan request for one object of the backend's scene, boxed from ground truth."""
+    frame = robot.robot_capture()
+    rows, cols = np.nonzero(frame.truth.labels == frame.truth.object_ids.index(object_id))
+    box = BBox(cols.min(), rows.min(), cols.max() - cols.min() + 1, rows.max() - rows.min() + 1)
+    return PlanRequest(
+        description=robot.robot_describe(),
+        frame=frame,
+        target=Detection(box, 1.0),
+        destination=destination,
+        start=robot.robot_joint_positions(),
+    )
+
+
+def carry_and_release(robot, plan, cancel: CancelToken) -> None:  # type: ignore[no-untyped-def]
+    """Execute pick, check the seal, carry, release: what the machine's states do."""
+    for trajectory in plan.pick:
+        assert robot.robot_execute(trajectory=trajectory, cancel=cancel)
+    robot.robot_set_vacuum(on=True)
+    robot.robot_wait(seconds=0.5)
+    assert robot.robot_pressure().kpa < -30
+    for trajectory in (*plan.lift, *plan.place):
+        assert robot.robot_execute(trajectory=trajectory, cancel=cancel)
+    robot.robot_set_vacuum(on=False)
+    robot.robot_wait(seconds=0.5)

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from orchestrator.hookspecs import hookimpl
+from orchestrator.options import reject_unknown
 from orchestrator.types import BBox, CameraFrame, Detection
 
 OPTION_DEFAULTS: dict[str, Any] = {"min_pixels": 30}
@@ -23,10 +24,7 @@ class SimOracleDetector:
 
     def __init__(self, options: dict[str, Any] | None = None) -> None:
         options = dict(options or {})
-        for key in options:
-            if key not in OPTION_DEFAULTS:
-                raise ValueError(f"sim-oracle detector: unknown option '{key}' "
-                                 f"(allowed: {', '.join(sorted(OPTION_DEFAULTS))})")
+        reject_unknown("sim-oracle detector", options, OPTION_DEFAULTS)
         self.min_pixels = options.get("min_pixels", OPTION_DEFAULTS["min_pixels"])
         if isinstance(self.min_pixels, bool) or not isinstance(self.min_pixels, int) \
                 or self.min_pixels < 1:

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from orchestrator.hookspecs import hookimpl
+from orchestrator.options import reject_unknown
 from orchestrator.types import CandidateView
 
 OPTIONS = {"snapshot_dir", "prefix", "stream"}
@@ -25,12 +26,7 @@ class ConsoleFeedback:
     kind = "feedback"
 
     def __init__(self, options: dict[str, Any]) -> None:
-        unknown = set(options) - OPTIONS
-        if unknown:
-            raise ValueError(
-                f"unknown option {', '.join(sorted(unknown))} "
-                f"(allowed: {', '.join(sorted(OPTIONS))})"
-            )
+        reject_unknown("feedback 'console'", options, OPTIONS)
         self.snapshot_dir = Path(options["snapshot_dir"]) if options.get("snapshot_dir") else None
         self.prefix = str(options.get("prefix", "robot> "))
         stream = options.get("stream", "stdout")

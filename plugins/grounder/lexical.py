@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from orchestrator.hookspecs import hookimpl
+from orchestrator.options import reject_unknown
 from orchestrator.scenario import PALETTE
 from orchestrator.types import BOX_CODES, CameraFrame, Detection, Grounding
 
@@ -1267,12 +1268,7 @@ class LexicalGrounder:
 
     def __init__(self, options: dict | None = None) -> None:
         options = dict(options or {})
-        unknown = sorted(set(options) - set(_OPTION_DEFAULTS))
-        if unknown:
-            raise ValueError(
-                f"grounder 'lexical-baseline': unknown option(s) {', '.join(unknown)}; "
-                f"allowed: {', '.join(sorted(_OPTION_DEFAULTS))}"
-            )
+        reject_unknown("grounder 'lexical-baseline'", options, _OPTION_DEFAULTS)
         merged = {**_OPTION_DEFAULTS, **options}
         for key, default in _OPTION_DEFAULTS.items():
             value = merged[key]

@@ -36,6 +36,7 @@ from ompl import geometric as og
 from ompl import util as ou
 
 from orchestrator.hookspecs import hookimpl
+from orchestrator.options import reject_unknown
 from orchestrator.types import (
     BinGeometry,
     CameraFrame,
@@ -84,10 +85,8 @@ _RRT_ATTEMPTS = 3
 
 def _check_options(options: dict) -> dict[str, float | int]:
     merged = dict(DEFAULT_OPTIONS)
-    allowed = ", ".join(sorted(DEFAULT_OPTIONS))
+    reject_unknown("planner 'ompl'", options, DEFAULT_OPTIONS)
     for key, value in (options or {}).items():
-        if key not in DEFAULT_OPTIONS:
-            raise ValueError(f"planner 'ompl': unknown option '{key}' (allowed: {allowed})")
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ValueError(f"planner 'ompl': option '{key}' must be a number, got {value!r}")
         if key == "seed" and (not float(value).is_integer() or value < 0):

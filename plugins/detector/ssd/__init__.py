@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from orchestrator.hookspecs import hookimpl
+from orchestrator.options import reject_unknown
 from orchestrator.types import BBox, CameraFrame, Detection
 
 PROJECT_ROOT = Path(__file__).resolve().parents[3]
@@ -55,10 +56,7 @@ class SSDObjectnessDetector:
 
     def __init__(self, options: dict[str, Any] | None = None) -> None:
         options = dict(options or {})
-        for key in options:
-            if key not in OPTION_DEFAULTS:
-                raise ValueError(f"ssd-objectness detector: unknown option '{key}' "
-                                 f"(allowed: {', '.join(sorted(OPTION_DEFAULTS))})")
+        reject_unknown("ssd-objectness detector", options, OPTION_DEFAULTS)
         self.score_threshold = _number(options, "score_threshold", 0.0, 1.0)
         self.nms_iou = _number(options, "nms_iou", 0.0, 1.0)
         limit = options.get("max_detections", OPTION_DEFAULTS["max_detections"])

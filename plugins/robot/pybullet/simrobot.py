@@ -42,6 +42,7 @@ import numpy as np
 import pybullet as p
 
 from orchestrator.hookspecs import hookimpl
+from orchestrator.options import reject_unknown
 from orchestrator.types import (
     CameraFrame,
     CancelToken,
@@ -142,10 +143,8 @@ class SimulatedRobot(ABC):
         refused with a message naming it (and, for a key, the allowed ones)."""
         defaults = {**SHARED_OPTION_DEFAULTS, **cls.option_defaults}
         values = dict(defaults)
-        allowed = ", ".join(sorted(defaults))
+        reject_unknown(f"{cls.name} robot", options, defaults)
         for key, value in (options or {}).items():
-            if key not in defaults:
-                raise ValueError(f"{cls.name} robot: unknown option '{key}' (allowed: {allowed})")
             default = defaults[key]
             if isinstance(default, bool):
                 ok = isinstance(value, bool)
