@@ -7,7 +7,7 @@ import logging
 import queue
 import sys
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -26,12 +26,15 @@ from orchestrator.types import ObjectState, Scenario, Utterance
 log = logging.getLogger("saypick")
 
 
-def build_plugins(config: Config, registry: PluginRegistry | None = None) -> Plugins:
-    """Instantiate the plugin the config names for every kind; errors name the YAML key."""
+def build_plugins(
+    config: Config, registry: PluginRegistry | None = None, kinds: Iterable[str] = KINDS
+) -> Plugins:
+    """Instantiate the plugin the config names for every kind (or only `kinds`, for tools
+    that need a few); errors name the YAML key."""
     registry = registry or PluginRegistry.discover()
     plugins = Plugins()
     try:
-        for kind in KINDS:
+        for kind in kinds:
             choice = config.plugins[kind]
             info = registry.get(kind, choice.name, f"{config.source}: plugins.{kind}")
             plugins.install(info, choice.options, f"{config.source}: plugins.{kind}")
@@ -51,6 +54,18 @@ def scenario_instructions(scenario: Scenario) -> list[Instruction]:
             replies = [fallback] if fallback else []
         items.append(Instruction(Utterance(spec.text), [Utterance(r) for r in replies], spec))
     return items
+
+
+def build_scene(plugins: Plugins, scenario: Scenario) -> None:
+    """Have the robot build (or check) a scenario's scene; its failure names the file."""
+    try:
+        plugins.robot.robot_load_scenario(scenario=scenario)
+    except SaypickError:
+        raise
+    except Exception as exc:  # the file was valid, but this robot cannot build it
+        raise SaypickError(
+            f"{scenario.source}: the robot could not build the scene: {exc}"
+        ) from exc
 
 
 @dataclass
@@ -133,14 +148,7 @@ class Runner:
             self.ctx.inbox.put(Instruction(Utterance(message.text)))
 
     def load_scenario(self, scenario: Scenario) -> None:
-        try:
-            self.plugins.robot.robot_load_scenario(scenario=scenario)
-        except SaypickError:
-            raise
-        except Exception as exc:  # the file was valid, but this robot cannot build it
-            raise SaypickError(
-                f"{scenario.source}: the robot could not build the scene: {exc}"
-            ) from exc
+        build_scene(self.plugins, scenario)
 
     def serve_answers(self) -> None:
         self.ctx.answers_from_bus = queue.Queue()

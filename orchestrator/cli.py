@@ -126,6 +126,24 @@ def build_parser() -> argparse.ArgumentParser:
     validate.add_argument("files", nargs="+")
     validate.set_defaults(func=cmd_validate)
 
+    evaluate = sub.add_parser(
+        "eval", help="score detection and grounding on scenario files (the paper's Tables I, II)"
+    )
+    evaluate.add_argument("scenarios", nargs="+", metavar="SCENARIO",
+                          help="scenario files (format 1), or folders of them (*.yaml)")
+    evaluate.add_argument("--json", metavar="OUT", help="write the figures and one record "
+                          "per instruction as JSON")
+    evaluate.add_argument("--config", help="YAML configuration (default: the shipped one)")
+    evaluate.add_argument("--plugins", metavar="KIND=NAME,...",
+                          help="choose the detector and/or grounder, e.g. "
+                          "detector=sim-oracle,grounder=lexical-baseline")
+    evaluate.add_argument("--object-margin", type=float, metavar="M",
+                          help="target ambiguity margin (default: the config's dialogue)")
+    evaluate.add_argument("--box-margin", type=float, metavar="M",
+                          help="destination ambiguity margin (default: the config's dialogue)")
+    evaluate.add_argument("--quiet", action="store_true", help="no progress bar")
+    evaluate.set_defaults(func=cmd_eval)
+
     data = sub.add_parser("data", help="training data")
     data_sub = data.add_subparsers(dest="data_command", required=True)
     gen = data_sub.add_parser("generate", help="render scenes with ground truth and instructions")
@@ -151,8 +169,23 @@ def build_parser() -> argparse.ArgumentParser:
     det.add_argument("--seed", type=int, default=0)
     det.add_argument("--resume", action="store_true", help="continue the checkpoint at --out")
     det.add_argument("--max-minutes", type=float, help="stop before an epoch that would end later")
+    det.add_argument("--depth", action=argparse.BooleanOptionalAction, default=True,
+                     help="also feed the depth map as a height channel")
     det.add_argument("--quiet", action="store_true", help="no progress bar")
     det.set_defaults(func=cmd_train_detector)
+    gr = train_sub.add_parser("grounder", help="the listener grounder (docs/grounder.md)")
+    gr.add_argument("--data", default="data",
+                    help="generated data: DATA/train/, and DATA/val/ for figures (default: data)")
+    gr.add_argument("--out", default="models/grounder.pt", help="checkpoint to write")
+    gr.add_argument("--epochs", type=int, default=30, help="epochs in all (default: 30)")
+    gr.add_argument("--scenes-per-batch", type=int, default=8)
+    gr.add_argument("--sentences-per-scene", type=int, default=24)
+    gr.add_argument("--max-scenes", type=int, help="train on only the first N scenes")
+    gr.add_argument("--seed", type=int, default=0)
+    gr.add_argument("--resume", action="store_true", help="continue the checkpoint at --out")
+    gr.add_argument("--max-minutes", type=float, help="stop before an epoch that would end later")
+    gr.add_argument("--quiet", action="store_true", help="no progress bar")
+    gr.set_defaults(func=cmd_train_grounder)
     return parser
 
 
@@ -402,6 +435,19 @@ def cmd_validate(args: argparse.Namespace) -> int:
     return EXIT_INPUT if bad else EXIT_OK
 
 
+def cmd_eval(args: argparse.Namespace) -> int:
+    from orchestrator import evaluation
+
+    config = evaluation.eval_config(args.config, args.plugins, args.object_margin,
+                                    args.box_margin)
+    scenarios = evaluation.load_scenarios(args.scenarios)
+    result = evaluation.evaluate(scenarios, config, progress=not args.quiet)
+    print(evaluation.format_tables(result))
+    if args.json:
+        evaluation.write_json(args.json, result)
+    return EXIT_OK
+
+
 def cmd_data_generate(args: argparse.Namespace) -> int:
     from training.generate import generate
 
@@ -425,7 +471,21 @@ def cmd_train_detector(args: argparse.Namespace) -> int:
     result = train(TrainOptions(data=args.data, out=args.out, epochs=args.epochs,
                                 batch_size=args.batch_size, image_size=args.image_size,
                                 seed=args.seed, resume=args.resume,
-                                max_minutes=args.max_minutes, progress=not args.quiet))
+                                max_minutes=args.max_minutes, depth=args.depth,
+                                progress=not args.quiet))
+    print(f"saypick: {args.out}: {result['epoch']} epochs trained")
+    return EXIT_OK
+
+
+
+def cmd_train_grounder(args: argparse.Namespace) -> int:
+    from plugins.grounder.listener.train import GrounderTrainOptions, train
+
+    result = train(GrounderTrainOptions(
+        data=args.data, out=args.out, epochs=args.epochs,
+        scenes_per_batch=args.scenes_per_batch, sentences_per_scene=args.sentences_per_scene,
+        max_scenes=args.max_scenes, seed=args.seed, resume=args.resume,
+        max_minutes=args.max_minutes, progress=not args.quiet))
     print(f"saypick: {args.out}: {result['epoch']} epochs trained")
     return EXIT_OK
 

@@ -1,10 +1,12 @@
-"""The ssd-objectness detector: it learns from generated scenes, checkpoints resume where
-they stopped, the plugin returns scored pixel boxes, NMS drops duplicates, AP50 is the
-VOC figure, and bad options or a missing checkpoint are refused clearly."""
+"""The ssd-objectness detector: it learns from generated scenes (RGB, or RGB + a height
+map from the depth), checkpoints resume where they stopped, the plugin returns scored
+pixel boxes, NMS drops duplicates, AP50 is the VOC figure, and bad options, a missing
+checkpoint or missing depth are refused clearly."""
 
 from __future__ import annotations
 
 import json
+import shutil
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -19,6 +21,7 @@ from orchestrator.errors import PluginError
 from orchestrator.registry import PluginRegistry, Plugins
 from orchestrator.types import CameraFrame, CameraModel, Detection
 from plugins.detector.ssd import SSDObjectnessDetector
+from plugins.detector.ssd.detect import CHECKPOINT_FORMAT, LoadedDetector, depth_tensor
 from plugins.detector.ssd.metrics import average_precision
 from plugins.detector.ssd.model import (
     DetectorConfig,
@@ -28,6 +31,7 @@ from plugins.detector.ssd.model import (
     nms,
 )
 from plugins.detector.ssd.train import (
+    TrainingError,
     TrainOptions,
     augment,
     batch_targets,
@@ -51,6 +55,7 @@ def data_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def trained(data_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """A one-epoch checkpoint with the default input: RGB + depth."""
     out = tmp_path_factory.mktemp("model") / "detector.pt"
     train(TrainOptions(data=str(data_root), out=str(out), epochs=1, batch_size=3,
                        image_size=SMALL, progress=False), log=lambda _: None)
@@ -104,9 +109,66 @@ def test_augmentation_moves_boxes_with_the_pixels() -> None:
     assert len(seen) >= 4  # flips and quarter turns did happen
 
 
+def test_augmentation_moves_the_height_channel_but_never_recolours_it() -> None:
+    image = torch.full((1, 4, 64, 64), 0.5)
+    image[0, 3] = 0.0
+    image[0, 3, 8:20, 30:60] = 1.0  # a raised bar where the box is
+    box = [torch.tensor([[30 / 64, 8 / 64, 60 / 64, 20 / 64]])]
+    generator = torch.Generator().manual_seed(3)
+    recoloured = False
+    for _ in range(12):
+        out, boxes = augment(image, box, generator)
+        assert out.shape == (1, 4, 64, 64)
+        x0, y0, x1, y1 = (boxes[0][0] * 64).round().int().tolist()
+        expected = torch.zeros(64, 64)
+        expected[y0:y1, x0:x1] = 1.0
+        # only the small height noise: no brightness, contrast or lighting change
+        assert (out[0, 3] - expected).abs().max() < 0.06
+        assert 0.003 < (out[0, 3] - expected).std() < 0.02
+        recoloured |= bool((out[0, :3] - 0.5).abs().max() > 0.05)
+    assert recoloured  # while the RGB channels were jittered
+
+
+def test_height_map_does_not_depend_on_the_camera_distance() -> None:
+    def scene(floor: float) -> np.ndarray:
+        depth = np.full((96, 96), floor, np.float32)
+        depth[10:40, 10:40] = floor - 0.15  # an object 15 cm tall
+        depth[60:70, 60:70] = floor - 1.0   # something far above everything: clipped
+        depth[80:90, 0:10] = floor + 0.5    # a hole: clipped below
+        depth[0, 95] = np.nan               # no reading
+        return depth
+
+    near, far = depth_tensor(scene(1.44), 48), depth_tensor(scene(2.3), 48)
+    assert near.shape == (1, 48, 48) and near.dtype == torch.float16
+    assert torch.allclose(near.float(), far.float(), atol=2e-3)
+    height = near[0].float()
+    assert height[10, 10] == pytest.approx(1.0, abs=2e-3)
+    assert height[45, 45] == 0.0  # the floor
+    assert height[32, 32] == 2.0 and height[42, 2] == -1.0
+    assert torch.isfinite(height).all()
+    bad = np.full((8, 8), np.inf, np.float32)
+    assert (depth_tensor(bad, 8) == 0).all()
+    with pytest.raises(ValueError, match=r"\(H, W\) depth map"):
+        depth_tensor(np.zeros((8, 8, 1), np.float32), 8)
+
+
+def test_training_with_depth_names_a_missing_depth_file(data_root: Path,
+                                                        tmp_path: Path) -> None:
+    record = next((data_root / "train").glob("train-*.json"))
+    shutil.copy(record, tmp_path)
+    shutil.copy(record.with_suffix(".png"), tmp_path)
+    assert len(load_scenes(tmp_path, SMALL).names) == 1  # RGB only: no depth needed
+    with pytest.raises(TrainingError, match=rf"{record.stem}\.depth\.npz: missing depth map"):
+        load_scenes(tmp_path, SMALL, depth=True)
+    scenes = load_scenes(data_root / "train", SMALL, depth=True)
+    assert scenes.heights is not None and scenes.heights.shape == (6, 1, SMALL, SMALL)
+    assert scenes.inputs(slice(0, 2)).shape == (2, 4, SMALL, SMALL)
+
+
 def test_training_checkpoints_and_resume_continues_the_epoch_count(
         data_root: Path, trained: Path, tmp_path: Path) -> None:
     first = torch.load(trained, weights_only=False)
+    assert first["config"]["in_channels"] == 4 and first["options"]["depth"] is True
     assert first["epoch"] == 1 and [h["epoch"] for h in first["history"]] == [1]
     assert 0.0 <= first["history"][0]["val_ap50"] <= 1.0
     out = tmp_path / "again.pt"
@@ -129,8 +191,8 @@ def _frame(data_root: Path) -> CameraFrame:
     cam = record["camera"]
     camera = CameraModel(width, height, tuple(cam["view_matrix"]),
                          tuple(cam["projection_matrix"]), cam["near"], cam["far"])
-    return CameraFrame(rgb=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB),
-                       depth=np.ones((height, width), np.float32), camera=camera)
+    depth = np.load(data_root / "train" / record["depth"])["depth"].astype(np.float32)
+    return CameraFrame(rgb=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), depth=depth, camera=camera)
 
 
 def test_plugin_returns_sorted_pixel_boxes_inside_the_image(data_root: Path,
@@ -155,8 +217,39 @@ def test_plugin_returns_sorted_pixel_boxes_inside_the_image(data_root: Path,
     big = CameraFrame(rgb=cv2.resize(frame.rgb, (512, 512)), depth=frame.depth,
                       camera=frame.camera)
     wide = SSDObjectnessDetector({"checkpoint": str(trained), "score_threshold": 0.0,
-                                  "max_detections": 7}).detector_detect(frame=big)
-    assert max(d.box.x + d.box.w for d in wide) > 256
+                                  "max_detections": 100}).detector_detect(frame=big)
+    assert 256 < max(d.box.x + d.box.w for d in wide) <= 512 + 1e-3
+
+
+def test_a_depth_checkpoint_needs_the_depth(data_root: Path, trained: Path) -> None:
+    detector = LoadedDetector.from_checkpoint(trained)
+    frame = _frame(data_root)
+    assert detector.config.in_channels == 4
+    assert len(detector.detect(frame.rgb, 0.0, max_detections=5, depth=frame.depth)) == 5
+    with pytest.raises(ValueError, match="trained on RGB \\+ depth.*needs the frame's depth"):
+        detector.detect(frame.rgb, 0.0)
+
+
+def test_a_checkpoint_from_before_depth_loads_as_rgb_only(data_root: Path,
+                                                          tmp_path: Path) -> None:
+    config = DetectorConfig(image_size=SMALL)
+    saved = config.to_dict()
+    del saved["in_channels"]  # written before the field existed
+    path = tmp_path / "old.pt"
+    torch.save({"format": CHECKPOINT_FORMAT, "kind": "ssd-objectness", "config": saved,
+                "model": SSDObjectness(config).state_dict(), "epoch": 1}, path)
+    detector = LoadedDetector.from_checkpoint(path)
+    assert detector.config.in_channels == 3
+    frame = _frame(data_root)
+    without = detector.detect(frame.rgb, 0.0, max_detections=5)
+    assert len(without) == 5
+    assert detector.detect(frame.rgb, 0.0, max_detections=5, depth=frame.depth) == without
+
+
+def test_train_command_takes_depth_on_by_default() -> None:
+    parser = cli.build_parser()
+    assert parser.parse_args(["train", "detector"]).depth is True
+    assert parser.parse_args(["train", "detector", "--no-depth"]).depth is False
 
 
 def test_nms_keeps_the_best_of_overlapping_boxes() -> None:

@@ -1,7 +1,8 @@
 """`detector: ssd-objectness` — a trained single-shot detector of "an object is here".
 
 It scores every anchor box as foreground or background only (the paper's section III-A),
-so objects of kinds it never saw are boxed too. Options:
+so objects of kinds it never saw are boxed too. A checkpoint trained with depth (the
+default) also reads the frame's depth map, as a height above the scene's floor. Options:
 
 * `checkpoint` — the trained weights (default `models/detector.pt`); a relative path is
   looked up from the working directory, then from the project root;
@@ -15,14 +16,12 @@ only when the plugin is constructed, so listing plugins stays fast.
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 from orchestrator.hookspecs import hookimpl
-from orchestrator.options import reject_unknown
+from orchestrator.options import file_option, number_option, reject_unknown
 from orchestrator.types import BBox, CameraFrame, Detection
 
-PROJECT_ROOT = Path(__file__).resolve().parents[3]
 DEFAULT_CHECKPOINT = "models/detector.pt"
 TRAIN_HINT = ("saypick train detector --data data --out models/detector.pt "
               "(after `saypick data generate --split train` and `--split val`)")
@@ -34,22 +33,6 @@ OPTION_DEFAULTS: dict[str, Any] = {
 }
 
 
-def resolve_checkpoint(path: str | Path) -> Path:
-    """A relative path: the working directory's file if there is one, else the project's."""
-    candidate = Path(path).expanduser()
-    if candidate.is_absolute() or candidate.exists():
-        return candidate
-    return PROJECT_ROOT / candidate
-
-
-def _number(options: dict[str, Any], key: str, low: float, high: float) -> float:
-    value = options.get(key, OPTION_DEFAULTS[key])
-    if isinstance(value, bool) or not isinstance(value, int | float) or not low <= value <= high:
-        raise ValueError(f"ssd-objectness detector: '{key}' must be a number in "
-                         f"[{low:g}, {high:g}], not {value!r}")
-    return float(value)
-
-
 class SSDObjectnessDetector:
     name = "ssd-objectness"
     kind = "detector"
@@ -57,18 +40,16 @@ class SSDObjectnessDetector:
     def __init__(self, options: dict[str, Any] | None = None) -> None:
         options = dict(options or {})
         reject_unknown("ssd-objectness detector", options, OPTION_DEFAULTS)
-        self.score_threshold = _number(options, "score_threshold", 0.0, 1.0)
-        self.nms_iou = _number(options, "nms_iou", 0.0, 1.0)
+        owner = "ssd-objectness detector"
+        self.score_threshold = number_option(owner, options, OPTION_DEFAULTS,
+                                             "score_threshold", 0.0, 1.0)
+        self.nms_iou = number_option(owner, options, OPTION_DEFAULTS, "nms_iou", 0.0, 1.0)
         limit = options.get("max_detections", OPTION_DEFAULTS["max_detections"])
         if isinstance(limit, bool) or not isinstance(limit, int) or limit < 1:
             raise ValueError(f"ssd-objectness detector: 'max_detections' must be an integer "
                              f">= 1, not {limit!r}")
         self.max_detections = limit
-        given = options.get("checkpoint", DEFAULT_CHECKPOINT)
-        if not isinstance(given, str | Path) or not str(given):
-            raise ValueError(f"ssd-objectness detector: 'checkpoint' must be a file path, "
-                             f"not {given!r}")
-        self.checkpoint = resolve_checkpoint(given)
+        self.checkpoint = file_option(owner, options, OPTION_DEFAULTS, "checkpoint")
         if not self.checkpoint.is_file():
             raise ValueError(f"ssd-objectness detector: no checkpoint at {self.checkpoint}; "
                              f"train one with `{TRAIN_HINT}`, or set the 'checkpoint' option")
@@ -83,7 +64,7 @@ class SSDObjectnessDetector:
     @hookimpl
     def detector_detect(self, frame: CameraFrame) -> list[Detection]:
         found = self.detector.detect(frame.rgb, self.score_threshold, self.nms_iou,
-                                     self.max_detections)
+                                     self.max_detections, depth=frame.depth)
         return [Detection(box=BBox(*box), score=score) for box, score in found]
 
 

@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import torch
 
+from orchestrator.imaging import height_map
 from plugins.detector.ssd.model import (
     DetectorConfig,
     SSDObjectness,
@@ -33,6 +34,24 @@ def image_tensor(rgb: np.ndarray, size: int) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).contiguous()
 
 
+def depth_tensor(depth: np.ndarray, size: int) -> torch.Tensor:
+    """(H, W) depth in metres along the optical axis -> (1, size, size) float16 height map.
+
+    The height map of orchestrator.imaging, resized to the network's input side."""
+    height = height_map(depth)
+    if height.shape[0] != size or height.shape[1] != size:
+        shrink = height.shape[0] > size and height.shape[1] > size
+        height = cv2.resize(height, (size, size),
+                            interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    return torch.from_numpy(np.ascontiguousarray(height)).to(torch.float16)[None]
+
+
+def network_input(images: torch.Tensor, heights: torch.Tensor | None) -> torch.Tensor:
+    """uint8 RGB (N, 3, S, S) and optional float16 heights (N, 1, S, S) -> float input."""
+    rgb = images.float().div_(255.0)
+    return rgb if heights is None else torch.cat([rgb, heights.float()], 1)
+
+
 @torch.no_grad()
 def predict(
     model: SSDObjectness,
@@ -42,7 +61,7 @@ def predict(
     nms_iou: float,
     max_detections: int,
 ) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """Float images (N, 3, S, S) in [0, 1] -> per image (xyxy normalised boxes, scores),
+    """Network input (N, C, S, S) (see network_input) -> per image (xyxy normalised boxes, scores),
     best first, after thresholding, NMS and the cap."""
     offsets, logits = model(images)
     scores = torch.softmax(logits.float(), -1)[..., 1].cpu()
@@ -87,12 +106,25 @@ class LoadedDetector:
         meta = {k: data.get(k) for k in ("epoch", "epochs", "history", "options")}
         return cls(model, config, anchors(config), torch.device(device), meta)
 
+    @property
+    def uses_depth(self) -> bool:
+        return self.config.in_channels == 4
+
     def detect(self, rgb: np.ndarray, score_threshold: float = 0.3, nms_iou: float = 0.45,
-               max_detections: int = 100) -> list[tuple[list[float], float]]:
-        """Boxes [x, y, w, h] in the pixels of `rgb`, with their objectness, best first."""
+               max_detections: int = 100,
+               depth: np.ndarray | None = None) -> list[tuple[list[float], float]]:
+        """Boxes [x, y, w, h] in the pixels of `rgb`, with their objectness, best first.
+        `depth` ((H, W) metres) is required by an RGB-D checkpoint, ignored otherwise."""
         height, width = rgb.shape[:2]
-        image = image_tensor(rgb, self.config.image_size).float().div_(255.0)
-        boxes, scores = predict(self.model, self.anchor_boxes, image[None].to(self.device),
+        side = self.config.image_size
+        heights = None
+        if self.uses_depth:
+            if depth is None:
+                raise ValueError("this ssd-objectness checkpoint was trained on RGB + depth "
+                                 "(in_channels 4): detect() needs the frame's depth map")
+            heights = depth_tensor(depth, side)[None]
+        image = network_input(image_tensor(rgb, side)[None], heights)
+        boxes, scores = predict(self.model, self.anchor_boxes, image.to(self.device),
                                 score_threshold, nms_iou, max_detections)[0]
         scale = torch.tensor([width, height, width, height], dtype=torch.float32)
         pixels = (boxes * scale).tolist()

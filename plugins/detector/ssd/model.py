@@ -30,6 +30,9 @@ class DetectorConfig:
     """Everything needed to rebuild the network and its anchors; stored in checkpoints."""
 
     image_size: int = 384
+    # 3: RGB only; 4: RGB plus the height map of detect.depth_tensor. Checkpoints from
+    # before the field existed are RGB-only, hence the default.
+    in_channels: int = 3
     widths: tuple[int, ...] = (16, 32, 64, 128, 160)  # stride 2, 4 (stem), 8, 16, 32
     depths: tuple[int, ...] = (3, 3, 2)  # 3x3 convs at strides 8, 16, 32
     neck_channels: int = 80
@@ -38,6 +41,11 @@ class DetectorConfig:
     anchor_scales: tuple[tuple[float, ...], ...] = ((0.028, 0.05), (0.08, 0.125), (0.19, 0.29))
     aspect_ratios: tuple[float, ...] = (1.0, 2.0, 0.5)
     strides: tuple[int, ...] = field(default=(8, 16, 32))
+
+    def __post_init__(self) -> None:
+        if self.in_channels not in (3, 4):
+            raise ValueError(f"in_channels must be 3 (RGB) or 4 (RGB + height), "
+                             f"not {self.in_channels!r}")
 
     @property
     def anchors_per_cell(self) -> int:
@@ -71,13 +79,15 @@ def _stage(cin: int, cout: int, depth: int) -> nn.Sequential:
 
 
 class SSDObjectness(nn.Module):
-    """Image (N, 3, S, S) in [0, 1] -> box offsets (N, A, 4) and class logits (N, A, 2)."""
+    """Input (N, C, S, S) -> box offsets (N, A, 4) and class logits (N, A, 2). Channels 0-2
+    are RGB in [0, 1]; with `in_channels` 4, channel 3 is the height map (about -1..2)."""
 
     def __init__(self, config: DetectorConfig) -> None:
         super().__init__()
         self.config = config
         w = config.widths
-        self.stem = nn.Sequential(_conv(3, w[0], 2), _conv(w[0], w[1], 2), _conv(w[1], w[1]))
+        self.stem = nn.Sequential(_conv(config.in_channels, w[0], 2), _conv(w[0], w[1], 2),
+                                  _conv(w[1], w[1]))
         d = config.depths
         self.stage8 = _stage(w[1], w[2], d[0])
         self.stage16 = _stage(w[2], w[3], d[1])
@@ -101,7 +111,13 @@ class SSDObjectness(nn.Module):
         nn.init.zeros_(self.box_head.bias)
 
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        x = self.stem((images - 0.45) / 0.25)  # roughly zero-mean, unit-spread pixels
+        if images.ndim != 4 or images.shape[1] != self.config.in_channels:
+            raise ValueError(f"the network takes (N, {self.config.in_channels}, S, S) input, "
+                             f"not shape {tuple(images.shape)}")
+        x = (images[:, :3] - 0.45) / 0.25  # roughly zero-mean, unit-spread pixels
+        if images.shape[1] > 3:  # the height map already has about unit spread
+            x = torch.cat([x, images[:, 3:]], 1)
+        x = self.stem(x)
         c8 = self.stage8(x)
         c16 = self.stage16(c8)
         c32 = self.stage32(c16)

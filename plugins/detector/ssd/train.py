@@ -1,15 +1,17 @@
 """`saypick train detector`: train the objectness SSD on generated scenes (docs/detector.md).
 
 Reads `DATA/train/*.png` with their `*.json` (per-object pixel boxes from the
-segmentation, written by `saypick data generate`) and, when present, `DATA/val/` for the
-per-epoch AP50. Every object showing at least `min_pixels` pixels (at 512 x 512, scaled
-with the image) is a box to find.
+segmentation, written by `saypick data generate`), with `depth` also their
+`*.depth.npz`, and, when present, `DATA/val/` for the per-epoch AP50. Every object
+showing at least `min_pixels` pixels (at 512 x 512, scaled with the image) is a box to
+find.
 
 Anchors are matched to boxes by IoU (>= 0.5 foreground, < 0.4 background, in between
 ignored; every box also takes its best anchor); the loss is smooth-L1 on the
 foreground anchors' offsets plus cross-entropy on foreground and the hardest background
 anchors (3 per foreground one), both per foreground anchor. Augmentation: flips and
-transposition with their boxes, colour and lighting jitter, sensor noise. Everything
+transposition with their boxes (the height channel too), colour and lighting jitter and
+sensor noise (RGB only; the height channel gets a little noise of its own). Everything
 random is seeded by (seed, epoch), so a resumed run draws what an unbroken one would.
 """
 
@@ -30,7 +32,13 @@ import torch
 from torch.nn import functional as F
 
 from orchestrator.errors import SaypickError
-from plugins.detector.ssd.detect import CHECKPOINT_FORMAT, image_tensor, predict
+from plugins.detector.ssd.detect import (
+    CHECKPOINT_FORMAT,
+    depth_tensor,
+    image_tensor,
+    network_input,
+    predict,
+)
 from plugins.detector.ssd.metrics import average_precision
 from plugins.detector.ssd.model import (
     DetectorConfig,
@@ -46,6 +54,7 @@ POS_IOU, NEG_IOU = 0.5, 0.4
 NEG_PER_POS = 3
 EVAL_SCORE_THRESHOLD = 0.05  # AP needs the low-scored tail of the ranking too
 EVAL_NMS_IOU = 0.45
+HEIGHT_NOISE = 0.01  # sd of the noise added to the height channel, in height units
 
 
 class TrainingError(SaypickError):
@@ -65,6 +74,7 @@ class TrainOptions:
     lr: float = 2e-3
     weight_decay: float = 1e-4
     min_pixels: int = 30
+    depth: bool = True  # RGB + height map (4 input channels) rather than RGB only
     progress: bool = True
 
 
@@ -74,25 +84,47 @@ class TrainOptions:
 @dataclass
 class SceneSet:
     """Images resized to the training side, uint8 (N, 3, S, S), and per image its boxes
-    as normalised xyxy (k, 4), plus the original pixel size of each image."""
+    as normalised xyxy (k, 4), plus the original pixel size of each image. `heights`:
+    float16 (N, 1, S, S) height maps (detect.depth_tensor), when loaded with depth."""
 
     images: torch.Tensor
     boxes: list[torch.Tensor]
     sizes: list[tuple[int, int]]  # (width, height)
     names: list[str]
+    heights: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return len(self.names)
 
+    def inputs(self, index: torch.Tensor | slice) -> torch.Tensor:
+        """Float network input (B, C, S, S) of the scenes picked by `index`."""
+        return network_input(self.images[index],
+                             None if self.heights is None else self.heights[index])
 
-def load_scenes(folder: str | Path, image_size: int, min_pixels: int = 30) -> SceneSet:
-    """Every `NAME.json` + `NAME.png` pair of a generated split folder."""
+
+def _load_depth(path: Path, scene: str) -> np.ndarray:
+    if not path.is_file():
+        raise TrainingError(f"{path}: missing depth map for {scene} (training with depth "
+                            f"needs NAME.depth.npz next to each scene; use --no-depth to "
+                            f"train on RGB only)")
+    try:
+        with np.load(path) as archive:
+            return archive["depth"]
+    except (OSError, ValueError, KeyError) as exc:
+        raise TrainingError(f"{path}: unreadable depth map for {scene} (expected an .npz "
+                            f"with key 'depth'): {exc}") from exc
+
+
+def load_scenes(folder: str | Path, image_size: int, min_pixels: int = 30,
+                depth: bool = False) -> SceneSet:
+    """Every `NAME.json` + `NAME.png` pair of a generated split folder, with `depth` also
+    its `NAME.depth.npz` as a height map."""
     folder = Path(folder)
     records = sorted(p for p in folder.glob("*.json") if not p.name.startswith("manifest-"))
     if not records:
         raise TrainingError(f"{folder}: no scenes (NAME.json + NAME.png) here; make some with "
                             f"`saypick data generate --out DIR --split {folder.name}`")
-    images, boxes, sizes, names = [], [], [], []
+    images, boxes, sizes, names, heights = [], [], [], [], []
     for path in records:
         record = json.loads(path.read_text(encoding="utf-8"))
         image_path = folder / record.get("image", f"{path.stem}.png")
@@ -108,10 +140,14 @@ def load_scenes(folder: str | Path, image_size: int, min_pixels: int = 30) -> Sc
             x, y, w, h = obj["bbox"]
             rows.append([x / width, y / height, (x + w) / width, (y + h) / height])
         images.append(image_tensor(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), image_size))
+        if depth:
+            depth_path = folder / record.get("depth", f"{path.stem}.depth.npz")
+            heights.append(depth_tensor(_load_depth(depth_path, path.name), image_size))
         boxes.append(torch.tensor(rows, dtype=torch.float32).reshape(-1, 4))
         sizes.append((width, height))
         names.append(path.stem)
-    return SceneSet(torch.stack(images), boxes, sizes, names)
+    return SceneSet(torch.stack(images), boxes, sizes, names,
+                    torch.stack(heights) if depth else None)
 
 
 # --- augmentation -------------------------------------------------------------------
@@ -119,11 +155,16 @@ def load_scenes(folder: str | Path, image_size: int, min_pixels: int = 30) -> Sc
 
 def augment(images: torch.Tensor, boxes: list[torch.Tensor],
             generator: torch.Generator) -> tuple[torch.Tensor, list[torch.Tensor]]:
-    """Float images (B, 3, S, S) in [0, 1] and their xyxy boxes, jittered per image."""
+    """Network input (B, C, S, S) and its xyxy boxes, jittered per image. Flips and the
+    transposition move every channel; the colour, lighting and noise changes touch RGB
+    (channels 0-2) only, and a height channel (3) gets HEIGHT_NOISE instead."""
     out_images, out_boxes = [], []
     batch = images.shape[0]
     draws = torch.rand(batch, 12, generator=generator)
-    noise = torch.randn(images.shape, generator=generator)
+    noise = torch.randn((batch, 3, *images.shape[2:]), generator=generator)
+    height_noise = (torch.randn((batch, images.shape[1] - 3, *images.shape[2:]),
+                                generator=generator) * HEIGHT_NOISE
+                    if images.shape[1] > 3 else None)
     side = images.shape[-1]
     ramp = torch.linspace(-1.0, 1.0, side)
     for i in range(batch):
@@ -137,6 +178,7 @@ def augment(images: torch.Tensor, boxes: list[torch.Tensor],
         if r[2] < 0.5:  # the camera looks straight down: a quarter turn is a scene too
             image = image.transpose(-1, -2)
             box = box[:, [1, 0, 3, 2]]
+        image, extra = image[:3], image[3:]
         brightness = 0.7 + 0.6 * r[3]
         contrast = 0.7 + 0.6 * r[4]
         saturation = 0.6 + 0.8 * r[5]
@@ -151,7 +193,10 @@ def augment(images: torch.Tensor, boxes: list[torch.Tensor],
         light = 1 + slope * (math.cos(angle) * ramp.view(1, -1)
                              + math.sin(angle) * ramp.view(-1, 1))
         image = image * light + noise[i] * (0.03 * r[11])
-        out_images.append(image.clamp(0.0, 1.0))
+        image = image.clamp(0.0, 1.0)
+        if height_noise is not None:
+            image = torch.cat([image, extra + height_noise[i]], 0)
+        out_images.append(image)
         out_boxes.append(box)
     return torch.stack(out_images), out_boxes
 
@@ -217,11 +262,15 @@ def evaluate_ap50(model: SSDObjectness, scenes: SceneSet, device: torch.device,
                   batch_size: int = 16, max_detections: int = 100) -> float:
     """AP50 of the model on a scene set, in each image's original pixels."""
     anchor_boxes = anchors(model.config)
+    if (model.config.in_channels == 4) != (scenes.heights is not None):
+        loaded = "with" if scenes.heights is not None else "without"
+        raise TrainingError(f"the network takes {model.config.in_channels} input channels "
+                            f"but the scenes were loaded {loaded} depth")
     was_training = model.training
     model.eval()
     detections, truths = [], []
     for start in range(0, len(scenes), batch_size):
-        chunk = scenes.images[start:start + batch_size].to(device).float().div_(255.0)
+        chunk = scenes.inputs(slice(start, start + batch_size)).to(device)
         results = predict(model, anchor_boxes, chunk, EVAL_SCORE_THRESHOLD, EVAL_NMS_IOU,
                           max_detections)
         for offset, (boxes, scores) in enumerate(results):
@@ -266,6 +315,8 @@ class Progress:
 def _device() -> torch.device:
     if torch.cuda.is_available():
         return torch.device("cuda")
+    if os.environ.get("OMP_NUM_THREADS"):  # an explicit thread budget wins
+        return torch.device("cpu")
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     torch.set_num_threads(max(1, cores or 1))
     return torch.device("cpu")
@@ -321,8 +372,13 @@ def train(options: TrainOptions, log: Any = None) -> dict[str, Any]:
         if config.image_size != options.image_size:
             say(f"resuming at the checkpoint's image size {config.image_size} "
                 f"(not {options.image_size})")
+        if (config.in_channels == 4) != options.depth:
+            say(f"resuming with the checkpoint's input, "
+                f"{'RGB + depth' if config.in_channels == 4 else 'RGB only'}")
     else:
-        config = DetectorConfig(image_size=options.image_size)
+        config = DetectorConfig(image_size=options.image_size,
+                                in_channels=4 if options.depth else 3)
+    with_depth = config.in_channels == 4
 
     torch.manual_seed(options.seed)
     model = SSDObjectness(config).to(device)
@@ -344,9 +400,9 @@ def train(options: TrainOptions, log: Any = None) -> dict[str, Any]:
                 f"to continue")
             return {"epoch": first_epoch, "history": history, "seconds_per_epoch": None}
 
-    train_set = load_scenes(train_folder, config.image_size, options.min_pixels)
+    train_set = load_scenes(train_folder, config.image_size, options.min_pixels, with_depth)
     val_folder = data / "val"
-    val_set = load_scenes(val_folder, config.image_size, options.min_pixels) \
+    val_set = load_scenes(val_folder, config.image_size, options.min_pixels, with_depth) \
         if val_folder.is_dir() and any(val_folder.glob("*.json")) else None
     anchor_cxcywh = anchors(config)
     anchor_xyxy = cxcywh_to_xyxy(anchor_cxcywh)
@@ -355,7 +411,8 @@ def train(options: TrainOptions, log: Any = None) -> dict[str, Any]:
     parameters = sum(p.numel() for p in model.parameters())
     say(f"training ssd-objectness: {len(train_set)} train scenes, "
         f"{len(val_set) if val_set else 0} val scenes, {config.image_size} px, "
-        f"{len(anchor_cxcywh)} anchors, {parameters / 1e6:.2f} M parameters, on {device}"
+        f"{'RGB + depth' if with_depth else 'RGB'}, {len(anchor_cxcywh)} anchors, "
+        f"{parameters / 1e6:.2f} M parameters, on {device}"
         + (f", from epoch {first_epoch + 1}" if first_epoch else ""))
 
     epoch_seconds: list[float] = []
@@ -374,7 +431,7 @@ def train(options: TrainOptions, log: Any = None) -> dict[str, Any]:
         totals = np.zeros(3)
         for step in range(steps_per_epoch):
             index = order[step * options.batch_size:(step + 1) * options.batch_size]
-            images = train_set.images[index].float().div_(255.0)
+            images = train_set.inputs(index)
             images, boxes = augment(images, [train_set.boxes[i] for i in index], generator)
             labels, targets = batch_targets(boxes, anchor_cxcywh, anchor_xyxy)
             for group in optimizer.param_groups:

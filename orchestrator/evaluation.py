@@ -1,0 +1,406 @@
+"""Offline evaluation on scenario files: the paper's Tables I and II, and decision latency.
+
+Each file's scene is built by the robot plugin and seen once -- one frame, one detector
+run -- and every instruction of the file is grounded on that frame and those detections,
+as the paper scores its modules on still images. Scoring reads the simulator's labels
+(`frame.truth`), which the plugins under test never see (the oracle detector excepted:
+it is the upper bound). The rules are in docs/evaluation.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from orchestrator.app import build_plugins, build_scene
+from orchestrator.config import Config, DialogueConfig, PluginChoice, load_config
+from orchestrator.errors import SaypickError
+from orchestrator.registry import PluginRegistry, Plugins
+from orchestrator.scenario import load_scenario, protocol_answer
+from orchestrator.types import (
+    BOX_CODES,
+    BBox,
+    CameraFrame,
+    Detection,
+    Grounding,
+    InstructionSpec,
+    Scenario,
+)
+from plugins.detector.ssd.metrics import average_precision
+from states.ground import candidates
+from training.generate import ProgressBar, image_boxes
+from training.instructions import MIN_VISIBLE_PX_512
+
+IOU_RIGHT = 0.5  # a chosen box is the target when it overlaps the target's this much
+EVAL_KINDS = ("robot", "detector", "grounder")  # what seeing and grounding need
+CHOOSABLE_KINDS = ("detector", "grounder")  # what --plugins may swap
+
+# Hatori et al. 2018, Tables I and II and the text around them (validation set).
+PAPER: dict[str, float] = {
+    "detection_ap50": 0.986,
+    "destination_top1": 0.955,
+    "target_top1": 0.880,
+    "target_top2": 0.955,
+    "target_top1_unambiguous": 0.949,
+    "target_top1_ambiguous": 0.636,
+    "target_top1_with_clarification": 0.927,
+    "judged_ambiguous_rate": 0.21,
+}
+
+
+# --- configuration and input --------------------------------------------------------
+
+
+def parse_plugin_choices(text: str) -> dict[str, str]:
+    """'detector=sim-oracle,grounder=lexical-baseline' -> {kind: plugin name}."""
+    choices: dict[str, str] = {}
+    for part in text.split(","):
+        kind, sep, name = (piece.strip() for piece in part.partition("="))
+        if not sep or not kind or not name:
+            raise SaypickError(f"--plugins: '{part.strip()}' is not KIND=NAME "
+                               "(e.g. detector=sim-oracle,grounder=lexical-baseline)")
+        if kind not in CHOOSABLE_KINDS:
+            raise SaypickError(f"--plugins: the {kind!r} plugin cannot be chosen here "
+                               f"(kinds: {', '.join(CHOOSABLE_KINDS)})")
+        if kind in choices:
+            raise SaypickError(f"--plugins: {kind} is chosen twice")
+        choices[kind] = name
+    return choices
+
+
+def eval_config(
+    path: str | Path | None,
+    plugin_choices: str | None = None,
+    object_margin: float | None = None,
+    box_margin: float | None = None,
+    registry: PluginRegistry | None = None,
+) -> Config:
+    """The configuration file (default: the shipped one) with the command line's choices.
+
+    A plugin named on the command line keeps the file's options only when the file names
+    the same plugin: another plugin's options would be refused as unknown.
+    """
+    config = load_config(path)
+    plugins = dict(config.plugins)
+    if plugin_choices:
+        registry = registry or PluginRegistry.discover()
+        for kind, name in parse_plugin_choices(plugin_choices).items():
+            registry.get(kind, name, f"--plugins {kind}")  # unknown names: the clear error
+            options = plugins[kind].options if plugins[kind].name == name else {}
+            plugins[kind] = PluginChoice(name, dict(options))
+    margins: dict[str, float] = {}
+    for flag, key, value in (("--object-margin", "object_margin", object_margin),
+                             ("--box-margin", "box_margin", box_margin)):
+        if value is None:
+            continue
+        if not math.isfinite(value) or value < 0:
+            raise SaypickError(f"{flag} must be a number >= 0, not {value}")
+        margins[key] = float(value)
+    return dataclasses.replace(config, plugins=plugins,
+                               dialogue=dataclasses.replace(config.dialogue, **margins))
+
+
+def scenario_files(args: Sequence[str | Path]) -> list[Path]:
+    """The files named, a folder standing for all its *.yaml files in name order."""
+    paths: list[Path] = []
+    for arg in args:
+        path = Path(arg)
+        if path.is_dir():
+            found = sorted(path.glob("*.yaml"))
+            if not found:
+                raise SaypickError(f"{path}: this folder holds no *.yaml scenario file")
+            paths += found
+        else:
+            paths.append(path)
+    return paths
+
+
+def load_scenarios(args: Sequence[str | Path]) -> list[Scenario]:
+    """Every scenario, validated before any scene is built (a bad file stops the run)."""
+    return [load_scenario(path) for path in scenario_files(args)]
+
+
+# --- seeing and grounding, timed ----------------------------------------------------
+
+
+def capture(plugins: Plugins, scenario: Scenario) -> CameraFrame:
+    """Build the scene and take one frame of it, which must carry the simulator's truth."""
+    build_scene(plugins, scenario)
+    frame = plugins.robot.robot_capture()
+    if frame.truth is None:
+        raise SaypickError(f"{scenario.source}: the robot's frames carry no ground truth; "
+                           "evaluation needs a simulated robot (robot: pybullet)")
+    return frame
+
+
+def detect(plugins: Plugins, frame: CameraFrame) -> tuple[list[Detection], float]:
+    """The detector's boxes and its wall-clock milliseconds."""
+    start = time.perf_counter()
+    detections = list(plugins.detector.detector_detect(frame=frame))
+    return detections, (time.perf_counter() - start) * 1000.0
+
+
+def ground(plugins: Plugins, frame: CameraFrame, detections: list[Detection],
+           sentences: list[str]) -> tuple[Grounding, float]:
+    """The grounder's scores for the sentences together and its wall-clock milliseconds."""
+    start = time.perf_counter()
+    grounding = plugins.grounder.grounder_ground(sentences=list(sentences), frame=frame,
+                                                 detections=list(detections))
+    elapsed = (time.perf_counter() - start) * 1000.0
+    if len(grounding.object_scores) != len(detections):
+        raise SaypickError(f"grounder '{plugins.infos['grounder'].name}' returned "
+                           f"{len(grounding.object_scores)} scores for {len(detections)} "
+                           "detections")
+    return grounding, elapsed
+
+
+@dataclass
+class Observation:
+    """One scene as the pipeline saw it, with the truth to score it by."""
+
+    scenario: Scenario
+    frame: CameraFrame
+    detections: list[Detection]
+    detect_ms: float
+    truth: dict[str, dict[str, Any]]  # object id -> {"bbox": [x, y, w, h] | None, "visible_px"}
+
+    @property
+    def min_visible_px(self) -> float:
+        """Fewer visible pixels make a sliver: 200 at 512 x 512, scaled with the image."""
+        height, width = self.frame.rgb.shape[:2]
+        return MIN_VISIBLE_PX_512 * width * height / (512 * 512)
+
+    def detection_truth(self) -> tuple[list[list[int]], list[list[int]]]:
+        """Ground-truth boxes for AP50, and the slivers' boxes, which AP ignores."""
+        objects, slivers = [], []
+        for seen in self.truth.values():
+            if seen["bbox"] is not None:
+                big = seen["visible_px"] >= self.min_visible_px
+                (objects if big else slivers).append(seen["bbox"])
+        return objects, slivers
+
+
+def observe(plugins: Plugins, scenario: Scenario) -> Observation:
+    frame = capture(plugins, scenario)
+    detections, detect_ms = detect(plugins, frame)
+    assert frame.truth is not None  # capture() checked
+    truth = image_boxes(np.asarray(frame.truth.labels), frame.truth.object_ids)
+    return Observation(scenario, frame, detections, detect_ms, truth)
+
+
+# --- one instruction ----------------------------------------------------------------
+
+
+def clarification_replies(scenario: Scenario, spec: InstructionSpec,
+                          max_rounds: int) -> list[str]:
+    """What the simulated operator answers, one reply per round: the file's answers, or
+    else the paper's protocol (the same target's other instruction sharing the fewest
+    words; none when the target has no other instruction)."""
+    if max_rounds < 1:
+        return []
+    if spec.answers:
+        return list(spec.answers[:max_rounds])
+    reply = protocol_answer(scenario, spec)
+    return [reply] if reply is not None else []
+
+
+def evaluate_instruction(plugins: Plugins, seen: Observation, spec: InstructionSpec,
+                         dialogue: DialogueConfig) -> tuple[dict[str, Any], float]:
+    """The instruction's record and its grounding milliseconds (first sentence alone)."""
+    target_bbox = seen.truth.get(spec.target, {"bbox": None})["bbox"]
+    target = BBox(*map(float, target_bbox)) if target_bbox is not None else None
+
+    def overlap(index: int) -> float:
+        return seen.detections[index].box.iou(target) if target is not None else 0.0
+
+    def shortlist(grounding: Grounding) -> list[int]:
+        scores = list(grounding.object_scores)
+        return candidates(scores, dialogue.object_margin) if scores else []
+
+    grounding, ground_ms = ground(plugins, seen.frame, seen.detections, [spec.text])
+    scores = list(grounding.object_scores)
+    ranked = candidates(scores, math.inf) if scores else []  # every detection, best first
+    chosen = shortlist(grounding)
+    iou = overlap(ranked[0]) if ranked else 0.0
+    correct = iou >= IOU_RIGHT
+    ambiguous = len(chosen) > 1
+    correct_after = correct
+    if ambiguous:
+        sentences = [spec.text]
+        for reply in clarification_replies(seen.scenario, spec, dialogue.max_clarifications):
+            sentences.append(reply)
+            again, _ = ground(plugins, seen.frame, seen.detections, sentences)
+            still = shortlist(again)
+            correct_after = overlap(still[0]) >= IOU_RIGHT
+            if len(still) == 1:
+                break
+    box_scores = grounding.destination_scores
+    predicted = max(BOX_CODES, key=lambda code: box_scores.get(code, -math.inf))
+    record = {
+        "scenario": seen.scenario.name,
+        "text": spec.text,
+        "target": spec.target,
+        "destination": spec.destination,
+        "predicted_destination": predicted,
+        "chosen_box": seen.detections[ranked[0]].box.as_list() if ranked else None,
+        "target_box": list(target_bbox) if target_bbox is not None else None,
+        "iou": iou,
+        "correct": correct,
+        "top2_hit": any(overlap(i) >= IOU_RIGHT for i in ranked[:2]),
+        "judged_ambiguous": ambiguous,
+        "candidates": [seen.detections[i].box.as_list() for i in chosen],
+        "correct_after_clarification": correct_after,
+    }
+    return record, ground_ms
+
+
+# --- all files ----------------------------------------------------------------------
+
+
+@dataclass
+class EvalResult:
+    summary: dict[str, Any]  # the figures, exactly the keys of the --json file but records
+    records: list[dict[str, Any]]
+    scenes: int
+    truth_objects: int  # ground-truth boxes behind detection_ap50
+    unique: int  # instructions written to be unique (no answers in the file)
+    plugins: dict[str, str] = field(default_factory=dict)  # kind -> name
+    dialogue: DialogueConfig = field(default_factory=DialogueConfig)
+
+    def as_json(self) -> dict[str, Any]:
+        return {**self.summary, "records": self.records}
+
+
+def _share(flags: list[bool]) -> float | None:
+    return sum(flags) / len(flags) if flags else None
+
+
+def _percentile(values: list[float], q: float) -> float | None:
+    return float(np.percentile(values, q)) if values else None
+
+
+def summarize(records: list[dict[str, Any]], unique: list[bool], ap50: float | None,
+              latencies_ms: list[float]) -> dict[str, Any]:
+    """The figures from the records (plus AP50 and the latencies, which need more)."""
+    written_unique = [r for r, u in zip(records, unique, strict=True) if u]
+    clear = [r for r in records if not r["judged_ambiguous"]]
+    ambiguous = [r for r in records if r["judged_ambiguous"]]
+    return {
+        "n_instructions": len(records),
+        "detection_ap50": ap50,
+        "destination_top1": _share([r["predicted_destination"] == r["destination"]
+                                    for r in records]),
+        "target_top1": _share([r["correct"] for r in records]),
+        "target_top2": _share([r["top2_hit"] for r in records]),
+        "target_top1_unique": _share([r["correct"] for r in written_unique]),
+        "target_top2_unique": _share([r["top2_hit"] for r in written_unique]),
+        "judged_ambiguous_rate": _share([r["judged_ambiguous"] for r in records]),
+        "target_top1_unambiguous": _share([r["correct"] for r in clear]),
+        "target_top1_ambiguous": _share([r["correct"] for r in ambiguous]),
+        "target_top1_with_clarification": _share([r["correct_after_clarification"]
+                                                  for r in records]),
+        "decision_latency_ms_p50": _percentile(latencies_ms, 50),
+        "decision_latency_ms_p95": _percentile(latencies_ms, 95),
+    }
+
+
+def evaluate(scenarios: Sequence[Scenario], config: Config, progress: bool = False,
+             registry: PluginRegistry | None = None) -> EvalResult:
+    """Score every instruction of every scenario; see the module docstring."""
+    plugins = build_plugins(config, registry, kinds=EVAL_KINDS)
+    bar = ProgressBar(len(scenarios), "eval") if progress else None
+    records: list[dict[str, Any]] = []
+    unique: list[bool] = []
+    latencies: list[float] = []
+    frames_detected, frames_truth, frames_ignored = [], [], []
+    try:
+        for done, scenario in enumerate(scenarios, start=1):
+            seen = observe(plugins, scenario)
+            objects, slivers = seen.detection_truth()
+            frames_detected.append([(d.box.as_list(), d.score) for d in seen.detections])
+            frames_truth.append(objects)
+            frames_ignored.append(slivers)
+            for spec in scenario.instructions:
+                record, ground_ms = evaluate_instruction(plugins, seen, spec, config.dialogue)
+                records.append(record)
+                unique.append(not spec.answers)
+                latencies.append(seen.detect_ms + ground_ms)
+            if bar is not None:
+                bar.update(done)
+    finally:
+        plugins.close()
+        if bar is not None:
+            bar.finish()
+    ap50 = (average_precision(frames_detected, frames_truth, IOU_RIGHT, ignored=frames_ignored)
+            if scenarios else None)
+    return EvalResult(
+        summary=summarize(records, unique, ap50, latencies),
+        records=records,
+        scenes=len(scenarios),
+        truth_objects=sum(len(t) for t in frames_truth),
+        unique=sum(unique),
+        plugins={kind: config.plugins[kind].name for kind in EVAL_KINDS},
+        dialogue=config.dialogue,
+    )
+
+
+# --- output -------------------------------------------------------------------------
+
+
+def _percent(value: float | None) -> str:
+    return "n/a" if value is None else f"{100.0 * value:.1f}%"
+
+
+def format_tables(result: EvalResult) -> str:
+    """The paper's Tables I and II with our figures beside them, and the latency line."""
+    s, n = result.summary, result.summary["n_instructions"]
+    ambiguous = sum(r["judged_ambiguous"] for r in result.records)
+    rows: list[tuple[str, str | None, int | str]] = [
+        ("Table I: modules", None, ""),
+        ("candidate object detection (AP50)", "detection_ap50", f"{result.truth_objects} obj"),
+        ("destination box selection (top-1)", "destination_top1", n),
+        ("target object selection (top-1)", "target_top1", n),
+        ("target object selection (top-2)", "target_top2", n),
+        ("  top-1, instructions written unique", "target_top1_unique", result.unique),
+        ("  top-2, instructions written unique", "target_top2_unique", result.unique),
+        ("Table II: target selection, top-1", None, ""),
+        ("unambiguous cases only", "target_top1_unambiguous", n - ambiguous),
+        ("ambiguous cases only (top-ranked)", "target_top1_ambiguous", ambiguous),
+        ("total (without clarification)", "target_top1", n),
+        ("total (with clarification)", "target_top1_with_clarification", n),
+        ("judged ambiguous", "judged_ambiguous_rate", n),
+    ]
+    p, d = result.plugins, result.dialogue
+    scenes = f"{result.scenes} scene" + ("" if result.scenes == 1 else "s")
+    lines = [
+        f"saypick eval: {n} instructions in {scenes}; detector {p['detector']}, grounder "
+        f"{p['grounder']}; margins object {d.object_margin:g}, box {d.box_margin:g}; "
+        f"at most {d.max_clarifications} clarifications",
+        "",
+        f"{'':<40}{'ours':>8}{'paper':>8}{'n':>9}",
+    ]
+    for label, key, count in rows:
+        if key is None:
+            lines.append(label)
+            continue
+        paper = _percent(PAPER[key]) if key in PAPER else "-"
+        lines.append(f"  {label:<38}{_percent(s[key]):>8}{paper:>8}{count!s:>9}")
+    p50, p95 = s["decision_latency_ms_p50"], s["decision_latency_ms_p95"]
+    latency = ("n/a" if p50 is None
+               else f"p50 {p50:.1f} ms, p95 {p95:.1f} ms over {n} instructions")
+    lines += ["", f"decision latency (detector on the scene + first grounding): {latency}"]
+    return "\n".join(lines)
+
+
+def write_json(path: str | Path, result: EvalResult) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result.as_json(), indent=2) + "\n", encoding="utf-8")

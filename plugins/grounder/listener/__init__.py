@@ -1,0 +1,63 @@
+"""`grounder: listener` — the paper's learned target grounder and destination classifier.
+
+Each detection is read from the camera frame (a crop of colour and height, its geometry,
+its relations to every other detection) and each sentence by a word-embedding LSTM; the
+target score is their cosine, in [-1, 1], and the scores of several sentences about one
+target (an instruction and its clarifications) add up. The destination scores are the
+classifier's probabilities for the four boxes, given the sentence and the box the best
+target candidate is in: the instruction's own, or, when it leaves the box open (no box
+above 0.5), the product over all sentences. Options:
+
+* `checkpoint` — the trained weights (default `models/grounder.pt`); a relative path is
+  looked up from the working directory, then from the project root.
+
+Train with `saypick train grounder` (docs/grounder.md). torch is imported only when the
+plugin is constructed, so listing plugins stays fast.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from orchestrator.hookspecs import hookimpl
+from orchestrator.options import file_option, reject_unknown
+from orchestrator.types import BOX_CODES, CameraFrame, Detection, Grounding
+
+OPTION_DEFAULTS: dict[str, Any] = {"checkpoint": "models/grounder.pt"}
+TRAIN_HINT = ("saypick train grounder --data data --out models/grounder.pt "
+              "(after `saypick data generate --split train` and `--split val`)")
+
+
+class ListenerGrounder:
+    name = "listener"
+    kind = "grounder"
+
+    def __init__(self, options: dict[str, Any] | None = None) -> None:
+        options = dict(options or {})
+        owner = "listener grounder"
+        reject_unknown(owner, options, OPTION_DEFAULTS)
+        self.checkpoint = file_option(owner, options, OPTION_DEFAULTS, "checkpoint")
+        if not self.checkpoint.is_file():
+            raise ValueError(f"{owner}: no checkpoint at {self.checkpoint}; train one with "
+                             f"`{TRAIN_HINT}`, or set the 'checkpoint' option")
+        from plugins.grounder.listener.inference import LoadedListener
+
+        try:
+            self.listener = LoadedListener.from_checkpoint(self.checkpoint)
+        except (OSError, RuntimeError, KeyError, ValueError) as exc:
+            raise ValueError(f"{owner}: cannot load {self.checkpoint}: {exc}") from exc
+
+    @hookimpl
+    def grounder_ground(self, sentences: list[str], frame: CameraFrame,
+                        detections: list[Detection]) -> Grounding:
+        if isinstance(sentences, str):
+            sentences = [sentences]
+        objects, boxes = self.listener.ground(list(sentences), frame.rgb, frame.depth,
+                                              [d.box.as_list() for d in detections])
+        return Grounding(object_scores=tuple(objects),
+                         destination_scores=dict(zip(BOX_CODES, boxes, strict=True)))
+
+
+@hookimpl
+def saypick_add_plugins(register) -> None:  # type: ignore[no-untyped-def]
+    register.add(ListenerGrounder)

@@ -1,0 +1,194 @@
+"""The listener network (paper section III-B), with the destination classifier.
+
+Image side, per candidate: a small CNN over the crop (colour + height), an MLP over the
+box's geometry, and the paper's relational features (pooled differences to all other
+objects). Text side: word + character-trigram embeddings, a bidirectional LSTM and
+attention pooling. The target score is the cosine between the sentence vector and the
+candidate vector, in [-1, 1].
+
+Two text-conditioned additions let a sentence speak about *other* objects, which the
+pooled features alone cannot: a "group" query weighs every object by how well it fits
+the description, so a candidate can count the fitting objects left of it or behind it
+("the second can from the left", "the bigger one"); a "landmark" query attends to the
+object a relation names ("next to the duck") and brings in where that object is.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from plugins.grounder.listener.features import (
+    GEOMETRY_DIM,
+    INDICATOR_DIM,
+    PAIR_DIM,
+    POOLED_DIM,
+)
+from plugins.grounder.listener.text import NGRAM_BUCKETS
+
+
+@dataclass
+class ListenerConfig:
+    vocab_size: int
+    embed_dim: int = 64
+    hidden: int = 96
+    joint_dim: int = 128
+    relation_dim: int = 32
+    word_dropout: float = 0.1
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class TextEncoder(nn.Module):
+    """Word ids (S, L) + trigram ids (S, L, G) -> `heads` attention-pooled vectors."""
+
+    def __init__(self, config: ListenerConfig, heads: int) -> None:
+        super().__init__()
+        self.words = nn.Embedding(config.vocab_size, config.embed_dim, padding_idx=0)
+        self.grams = nn.EmbeddingBag(NGRAM_BUCKETS, config.embed_dim, mode="mean",
+                                     padding_idx=0)
+        self.lstm = nn.LSTM(config.embed_dim, config.hidden, batch_first=True,
+                            bidirectional=True)
+        self.attention = nn.Linear(2 * config.hidden, heads)
+        self.word_dropout = config.word_dropout
+        self.out_dim = 2 * config.hidden
+
+    def forward(self, ids: torch.Tensor, grams: torch.Tensor) -> torch.Tensor:
+        present = ids > 0
+        if self.training and self.word_dropout > 0:
+            # a dropped word loses its id and its spelling: the sentence must still be read
+            dropped = (torch.rand(ids.shape, device=ids.device) < self.word_dropout) & present
+            ids = torch.where(dropped, torch.ones_like(ids), ids)
+            grams = grams.masked_fill(dropped[..., None], 0)
+        s, length, g = grams.shape
+        gram_vectors = self.grams(grams.reshape(-1, g)).reshape(s, length, -1)
+        x = self.words(ids) + gram_vectors
+        hidden, _ = self.lstm(x)
+        weights = self.attention(hidden).masked_fill(~present[..., None], float("-inf"))
+        weights = torch.softmax(weights, dim=1)  # over the words, per head
+        return torch.einsum("slh,sld->shd", weights, hidden)
+
+
+def _conv(cin: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout),
+                         nn.ReLU(inplace=True))
+
+
+class CropCNN(nn.Module):
+    """(M, 4, 32, 32) crops -> (M, out) vectors."""
+
+    def __init__(self, out: int) -> None:
+        super().__init__()
+        self.layers = nn.Sequential(
+            _conv(4, 16), nn.MaxPool2d(2),
+            _conv(16, 32), _conv(32, 32), nn.MaxPool2d(2),
+            _conv(32, 64), nn.MaxPool2d(2),
+            _conv(64, out),
+        )
+
+    def forward(self, crops: torch.Tensor) -> torch.Tensor:
+        x = self.layers(crops)
+        return x.mean((2, 3)) + x.amax((2, 3))
+
+
+@dataclass
+class SceneBatch:
+    """B pictures padded to N candidates each."""
+
+    crops: torch.Tensor  # (B, N, 4, 32, 32)
+    geometry: torch.Tensor  # (B, N, GEOMETRY_DIM)
+    pooled: torch.Tensor  # (B, N, POOLED_DIM)
+    pairs: torch.Tensor  # (B, N, N, PAIR_DIM)
+    indicators: torch.Tensor  # (B, N, N, INDICATOR_DIM)
+    mask: torch.Tensor  # (B, N) bool: a real candidate
+
+
+def masked_softmax(logits: torch.Tensor, mask: torch.Tensor, dim: int) -> torch.Tensor:
+    logits = logits.masked_fill(~mask, float("-inf"))
+    out = torch.softmax(logits, dim=dim)
+    return torch.nan_to_num(out, nan=0.0)  # rows with nothing to attend to
+
+
+def _centred(vectors: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Vectors minus their mean over the picture's candidates (dim -2).
+
+    What all candidates share says nothing about which one is meant; left in, it grows
+    during training until every cosine is the same (a collapse seen without this)."""
+    mask = mask.to(vectors.dtype)
+    mean = (vectors * mask).sum(-2, keepdim=True) / mask.sum(-2, keepdim=True).clamp(min=1)
+    return vectors - mean
+
+
+class Listener(nn.Module):
+    def __init__(self, config: ListenerConfig) -> None:
+        super().__init__()
+        self.config = config
+        d, r = config.joint_dim, config.relation_dim
+        self.text = TextEncoder(config, heads=3)  # group, landmark, target
+        t = self.text.out_dim
+        self.group_query = nn.Linear(t, d)
+        self.landmark_query = nn.Linear(t, d)
+        self.target_query = nn.Sequential(nn.Linear(t, d), nn.ReLU(), nn.Linear(d, d))
+        self.cnn = CropCNN(d)
+        self.geometry = nn.Sequential(nn.Linear(GEOMETRY_DIM, 32), nn.ReLU())
+        self.object = nn.Sequential(nn.Linear(d + 32 + POOLED_DIM, d), nn.ReLU(),
+                                    nn.Linear(d, d))
+        self.relation = nn.Sequential(nn.Linear(PAIR_DIM, r), nn.ReLU(), nn.Linear(r, r))
+        self.fuse = nn.Sequential(nn.Linear(d + INDICATOR_DIM + r, d + r), nn.ReLU(),
+                                  nn.Linear(d + r, d))
+        self.group_scale = nn.Parameter(torch.tensor(5.0))
+        self.group_bias = nn.Parameter(torch.tensor(0.0))
+        self.landmark_scale = nn.Parameter(torch.tensor(10.0))
+        # destination classifier: the same text architecture, its own weights
+        self.destination_text = TextEncoder(config, heads=1)
+        self.destination = nn.Sequential(nn.Linear(t + 4, d), nn.ReLU(), nn.Linear(d, 4))
+
+    def objects(self, scenes: SceneBatch) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per candidate vectors (B, N, d) and relation codes (B, N, N, r)."""
+        b, n = scenes.mask.shape
+        visual = self.cnn(scenes.crops.reshape(b * n, *scenes.crops.shape[2:])).reshape(b, n, -1)
+        vectors = self.object(torch.cat([visual, self.geometry(scenes.geometry),
+                                         scenes.pooled], -1))
+        return vectors, self.relation(scenes.pairs)
+
+    def scores(self, scenes: SceneBatch, ids: torch.Tensor, grams: torch.Tensor,
+               encoded: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+        """Cosine scores (B, K, N) of K sentences per picture (ids (B, K, L)) for each
+        candidate; padded candidates score -2."""
+        b, k, length = ids.shape
+        vectors, relations = encoded if encoded is not None else self.objects(scenes)
+        pooled = self.text(ids.reshape(b * k, length), grams.reshape(b * k, length, -1))
+        pooled = pooled.reshape(b, k, 3, -1)
+        mask = scenes.mask
+        n = mask.shape[1]
+        unit = F.normalize(_centred(vectors, mask[..., None]), dim=-1)  # (B, N, d)
+
+        group = F.normalize(self.group_query(pooled[:, :, 0]), dim=-1)  # (B, K, d)
+        fit = torch.sigmoid(self.group_scale * torch.einsum("bkd,bnd->bkn", group, unit)
+                            + self.group_bias) * mask[:, None, :]
+        counts = torch.einsum("bkj,bijc->bkic", fit, scenes.indicators) / 5.0
+
+        landmark = F.normalize(self.landmark_query(pooled[:, :, 1]), dim=-1)
+        logits = self.landmark_scale * torch.einsum("bkd,bnd->bkn", landmark, unit)
+        others = ~torch.eye(n, dtype=torch.bool, device=mask.device)
+        allowed = (others[None] & mask[:, None, :])[:, None]  # (B, 1, Ni, Nj)
+        attend = masked_softmax(logits[:, :, None, :].expand(b, k, n, n), allowed, dim=-1)
+        context = torch.einsum("bkij,bijr->bkir", attend, relations)
+
+        fused = self.fuse(torch.cat([vectors[:, None].expand(b, k, n, -1), counts, context], -1))
+        target = F.normalize(self.target_query(pooled[:, :, 2]), dim=-1)
+        fused = F.normalize(_centred(fused, mask[:, None, :, None]), dim=-1)
+        cosine = torch.einsum("bkd,bknd->bkn", target, fused)
+        return cosine.masked_fill(~mask[:, None, :], -2.0)
+
+    def destination_logits(self, ids: torch.Tensor, grams: torch.Tensor,
+                           target_quadrant: torch.Tensor) -> torch.Tensor:
+        """(S, 4) logits over tl tr bl br; the target's own box resolves relative names
+        ("the box diagonally opposite", "the other top box")."""
+        pooled = self.destination_text(ids, grams)[:, 0]
+        where = F.one_hot(target_quadrant, 4).float()
+        return self.destination(torch.cat([pooled, where], -1))

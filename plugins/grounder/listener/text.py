@@ -1,0 +1,72 @@
+"""Words to ids for the listener's text encoder.
+
+Every word gets two kinds of ids: its own (words seen fewer than `min_count` times in
+training become UNK) and the hashed character trigrams of `<word>`. The trigrams give a
+misspelt or never-seen word ("yelow", "crimsonish") most of the vector of the words it
+resembles, where a word id alone would have nothing but UNK.
+"""
+
+from __future__ import annotations
+
+import re
+import zlib
+from collections import Counter
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import torch
+
+PAD, UNK = 0, 1
+NGRAM_BUCKETS = 8192
+MAX_NGRAMS = 12  # trigrams kept per word: enough for words of up to ten letters
+MAX_TOKENS = 40  # words kept per sentence; instructions are far shorter
+
+_WORD = re.compile(r"[a-z]+|[0-9]+")
+
+
+def tokenize(sentence: str) -> list[str]:
+    """Lowercase words and numbers; punctuation and apostrophes split words."""
+    return _WORD.findall(sentence.lower())[:MAX_TOKENS] or ["<empty>"]
+
+
+def word_ngrams(word: str) -> list[int]:
+    """Hashed character trigrams of `<word>`, as bucket ids >= 1 (0 pads)."""
+    marked = f"<{word}>"
+    grams = [marked[i:i + 3] for i in range(len(marked) - 2)][:MAX_NGRAMS]
+    return [1 + zlib.crc32(g.encode()) % (NGRAM_BUCKETS - 1) for g in grams]
+
+
+@dataclass
+class Vocabulary:
+    words: list[str]  # index = id; 0 is <pad>, 1 is <unk>
+
+    def __post_init__(self) -> None:
+        self.index = {w: i for i, w in enumerate(self.words)}
+        self._cache: dict[str, tuple[int, list[int]]] = {}
+
+    def _word(self, word: str) -> tuple[int, list[int]]:
+        known = self._cache.get(word)
+        if known is None:
+            grams = word_ngrams(word)
+            known = (self.index.get(word, UNK), grams + [0] * (MAX_NGRAMS - len(grams)))
+            self._cache[word] = known
+        return known
+
+    @classmethod
+    def build(cls, sentences: Iterable[str], min_count: int = 2) -> Vocabulary:
+        counts = Counter(w for s in sentences for w in tokenize(s))
+        kept = sorted(w for w, c in counts.items() if c >= min_count)
+        return cls(["<pad>", "<unk>", *kept])
+
+    def __len__(self) -> int:
+        return len(self.words)
+
+    def encode(self, sentences: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Word ids (S, L) and trigram ids (S, L, MAX_NGRAMS), padded with 0."""
+        tokens = [[self._word(w) for w in tokenize(s)] for s in sentences]
+        length = max(len(t) for t in tokens)
+        pad = (PAD, [0] * MAX_NGRAMS)
+        rows = [t + [pad] * (length - len(t)) for t in tokens]
+        ids = torch.tensor([[w[0] for w in row] for row in rows], dtype=torch.long)
+        grams = torch.tensor([[w[1] for w in row] for row in rows], dtype=torch.long)
+        return ids, grams

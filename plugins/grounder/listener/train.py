@@ -1,0 +1,463 @@
+"""`saypick train grounder`: train the listener on generated scenes (docs/grounder.md).
+
+Reads `DATA/train/` (and `DATA/val/` for per-epoch figures): each scene's picture, depth,
+the objects' ground-truth boxes and the instructions with their candidates and answers.
+Training boxes are jittered the way a detector's boxes differ from the truth.
+
+Loss (the paper's): a hinge with margin m = 0.1 between the right sentence-object pair
+and (a) the same sentence with a wrong object, (b) a wrong sentence with the right
+object. A sentence written to be ambiguous has no wrong objects among the ones it fits:
+those are left out of (a), which is what teaches the scores of look-alikes to stay
+within the margin. (c) The same hinge on the summed scores of an ambiguous sentence and
+one of its clarifying answers, against every other object: how clarification is used.
+The destination classifier is trained with cross-entropy.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+import yaml
+from torch.nn import functional as F
+
+from orchestrator.errors import SaypickError
+from orchestrator.imaging import height_map
+from orchestrator.progress import ProgressBar
+from orchestrator.types import BOX_CODES
+from plugins.grounder.listener.features import SceneFeatures, scene_features
+from plugins.grounder.listener.model import Listener, ListenerConfig, SceneBatch
+from plugins.grounder.listener.text import Vocabulary
+
+CHECKPOINT_FORMAT = 1
+MARGIN = 0.1  # the paper's training margin; the ambiguity margins are measured against it
+DESTINATION_SENTENCES = 8  # per picture and step, for the destination classifier
+HARDEST_WEIGHT = 0.5  # of the hardest wrong pair's hinge, reached after HARDEST_RAMP epochs
+HARDEST_RAMP = 3  # the hardest-pair term from the first step collapses every score to one
+
+
+class TrainingError(SaypickError):
+    """Training data or options break a rule."""
+
+
+@dataclass
+class GrounderTrainOptions:
+    data: str
+    out: str = "models/grounder.pt"
+    epochs: int = 30
+    scenes_per_batch: int = 8
+    sentences_per_scene: int = 24
+    seed: int = 0
+    resume: bool = False
+    max_minutes: float | None = None
+    max_scenes: int | None = None  # use only the first N training scenes (quick runs, tests)
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    min_pixels: int = 30
+    progress: bool = True
+
+
+# --- data ---------------------------------------------------------------------------
+
+
+@dataclass
+class Sentence:
+    text: str
+    target: int  # index into the scene's objects
+    destination: int  # index into BOX_CODES
+    candidates: list[int]  # objects the sentence fits (the target first)
+    answers: list[str]
+    unique: bool
+
+
+@dataclass
+class Scene:
+    name: str
+    rgb: np.ndarray  # (H, W, 3) uint8
+    heights: np.ndarray  # (H, W) float16
+    boxes: np.ndarray  # (N, 4) [x, y, w, h] px
+    sentences: list[Sentence] = field(default_factory=list)
+
+
+def load_split(folder: str | Path, min_pixels: int = 30, limit: int | None = None,
+               progress: bool = True) -> list[Scene]:
+    """Every generated scene of a split folder (NAME.json + .png + .depth.npz + .yaml)."""
+    folder = Path(folder)
+    records = sorted(p for p in folder.glob("*.json") if not p.name.startswith("manifest-"))
+    if limit is not None:
+        records = records[:limit]
+    if not records:
+        raise TrainingError(f"{folder}: no scenes (NAME.json + NAME.png) here; make some with "
+                            f"`saypick data generate --split {folder.name}`")
+    bar = ProgressBar(len(records), f"loading {folder.name}", unit="scene", enabled=progress)
+    scenes = []
+    for count, path in enumerate(records, start=1):
+        scenes.append(_load_scene(folder, path, min_pixels))
+        bar.update(count)
+    bar.finish()
+    return scenes
+
+
+def _load_scene(folder: Path, path: Path, min_pixels: int) -> Scene:
+    record = json.loads(path.read_text(encoding="utf-8"))
+    image = folder / record.get("image", f"{path.stem}.png")
+    bgr = cv2.imread(str(image), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise TrainingError(f"{image}: missing or unreadable image for {path.name}")
+    depth_file = folder / record.get("depth", f"{path.stem}.depth.npz")
+    try:
+        depth = np.load(depth_file)["depth"]
+    except (OSError, KeyError, ValueError) as exc:
+        raise TrainingError(f"{depth_file}: missing or unreadable depth for {path.name} "
+                            f"({exc})") from exc
+    scenario = folder / f"{path.stem}.yaml"
+    try:
+        answers = [list(i.get("answers") or []) for i in
+                   yaml.safe_load(scenario.read_text(encoding="utf-8"))["instructions"]]
+    except (OSError, KeyError, TypeError, yaml.YAMLError) as exc:
+        raise TrainingError(f"{scenario}: missing or unreadable scenario for {path.name} "
+                            f"({exc})") from exc
+    height, width = bgr.shape[:2]
+    least = min_pixels * width * height / (512 * 512)
+    index: dict[str, int] = {}
+    boxes = []
+    for obj in record["objects"]:
+        if obj.get("bbox") is not None and obj.get("visible_px", 0) >= least:
+            index[obj["id"]] = len(boxes)
+            boxes.append(obj["bbox"])
+    scene = Scene(path.stem, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB),
+                  height_map(depth).astype(np.float16), np.asarray(boxes, np.float32))
+    instructions = record["instructions"]
+    if len(answers) != len(instructions):
+        raise TrainingError(f"{scenario}: {len(answers)} instructions, but {path.name} has "
+                            f"{len(instructions)}")
+    for spec, replies in zip(instructions, answers, strict=True):
+        if spec["target"] not in index:
+            continue
+        others = [index[c] for c in spec.get("candidates", []) if c in index]
+        target = index[spec["target"]]
+        scene.sentences.append(Sentence(
+            spec["text"], target, BOX_CODES.index(spec["destination"]),
+            [target] + [c for c in others if c != target], replies, not spec.get("ambiguous")))
+    return scene
+
+
+def jitter_boxes(boxes: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Shift and scale boxes about as much as a detector's boxes differ from the truth."""
+    x, y, w, h = boxes.T
+    cx = x + w / 2 + rng.normal(0, 0.05, len(boxes)) * w
+    cy = y + h / 2 + rng.normal(0, 0.05, len(boxes)) * h
+    w = w * np.exp(rng.normal(0, 0.08, len(boxes)))
+    h = h * np.exp(rng.normal(0, 0.08, len(boxes)))
+    return np.column_stack([cx - w / 2, cy - h / 2, w, h]).astype(np.float32)
+
+
+def collate(features: list[SceneFeatures]) -> SceneBatch:
+    """Pad B pictures' features to the most candidates among them."""
+    b, n = len(features), max(len(f.quadrant) for f in features)
+    first = features[0]
+    crops = torch.zeros(b, n, *first.crops.shape[1:])
+    geometry = torch.zeros(b, n, first.geometry.shape[1])
+    pooled = torch.zeros(b, n, first.pooled.shape[1])
+    pairs = torch.zeros(b, n, n, first.pairs.shape[2])
+    indicators = torch.zeros(b, n, n, first.indicators.shape[2])
+    mask = torch.zeros(b, n, dtype=torch.bool)
+    for i, f in enumerate(features):
+        m = len(f.quadrant)
+        crops[i, :m], geometry[i, :m], pooled[i, :m] = f.crops, f.geometry, f.pooled
+        pairs[i, :m, :m], indicators[i, :m, :m] = f.pairs, f.indicators
+        mask[i, :m] = True
+    return SceneBatch(crops, geometry, pooled, pairs, indicators, mask)
+
+
+def _encode_grid(vocab: Vocabulary, texts: list[list[str]]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sentences per picture (B lists of K, '' for none) -> ids (B, K, L), grams."""
+    b, k = len(texts), max(len(t) for t in texts)
+    flat = [t for row in texts for t in row + [""] * (k - len(row))]
+    ids, grams = vocab.encode([t or "<pad>" for t in flat])
+    empty = torch.tensor([not t for t in flat])
+    ids[empty], grams[empty] = 0, 0
+    ids[empty, 0] = 1  # an empty slot reads as one UNK word so the LSTM has something
+    return ids.reshape(b, k, -1), grams.reshape(b, k, *grams.shape[1:])
+
+
+# --- loss ---------------------------------------------------------------------------
+
+
+def _hinge(positive: torch.Tensor, negative: torch.Tensor, mask: torch.Tensor,
+           hardest: float) -> torch.Tensor:
+    """Mean hinge per row over every wrong pair, plus `hardest` x the worst one's."""
+    losses = F.relu(MARGIN - positive[..., None] + negative) * mask
+    count = mask.sum(-1).clamp(min=1)
+    per_row = losses.sum(-1) / count + hardest * losses.amax(-1)
+    rows = mask.any(-1)
+    return (per_row * rows).sum() / rows.sum().clamp(min=1)
+
+
+@dataclass
+class Batch:
+    scenes: SceneBatch
+    ids: torch.Tensor  # (B, K, L)
+    grams: torch.Tensor
+    answer_ids: torch.Tensor  # (B, A, L): one answer for each sentence that has some
+    answer_grams: torch.Tensor
+    answer_of: torch.Tensor  # (B, A) long: the sentence (index into K) each answers
+    answer_valid: torch.Tensor  # (B, A) bool
+    valid: torch.Tensor  # (B, K) bool
+    target: torch.Tensor  # (B, K) long
+    destination: torch.Tensor  # (B, K) long
+    fits: torch.Tensor  # (B, K, N) bool: the sentence fits this object (target included)
+    quadrant: torch.Tensor  # (B, K) long: the target's box
+
+
+def make_batch(scenes: list[Scene], vocab: Vocabulary, per_scene: int,
+               rng: np.random.Generator, jitter: bool) -> Batch:
+    features, chosen = [], []
+    for scene in scenes:
+        boxes = jitter_boxes(scene.boxes, rng) if jitter else scene.boxes
+        features.append(scene_features(scene.rgb, scene.heights.astype(np.float32), boxes))
+        picks = rng.choice(len(scene.sentences), min(per_scene, len(scene.sentences)),
+                           replace=False)
+        chosen.append([scene.sentences[i] for i in picks])
+    batch = collate(features)
+    b, n = batch.mask.shape
+    k = max(len(c) for c in chosen)
+    ids, grams = _encode_grid(vocab, [[s.text for s in c] for c in chosen])
+    # only sentences with answers get one (a quarter of them): no LSTM time on padding
+    answered = [[j for j, s in enumerate(c) if s.answers] or [0] for c in chosen]
+    replies = [[(c[j].answers[int(rng.integers(len(c[j].answers)))] if c[j].answers else "")
+                for j in rows] for c, rows in zip(chosen, answered, strict=True)]
+    answer_ids, answer_grams = _encode_grid(vocab, replies)
+    width = answer_ids.shape[1]
+    answer_of = torch.tensor([rows + [0] * (width - len(rows)) for rows in answered])
+    answer_valid = torch.tensor([[bool(r) for r in row + [""] * (width - len(row))]
+                                 for row in replies])
+    valid = torch.zeros(b, k, dtype=torch.bool)
+    target = torch.zeros(b, k, dtype=torch.long)
+    destination = torch.zeros(b, k, dtype=torch.long)
+    fits = torch.zeros(b, k, n, dtype=torch.bool)
+    quadrant = torch.zeros(b, k, dtype=torch.long)
+    for i, (c, f) in enumerate(zip(chosen, features, strict=True)):
+        for j, s in enumerate(c):
+            valid[i, j] = True
+            target[i, j], destination[i, j] = s.target, s.destination
+            fits[i, j, s.candidates] = True
+            quadrant[i, j] = f.quadrant[s.target]
+    return Batch(batch, ids, grams, answer_ids, answer_grams, answer_of, answer_valid, valid,
+                 target, destination, fits, quadrant)
+
+
+def batch_loss(model: Listener, batch: Batch,
+               hardest: float = HARDEST_WEIGHT) -> tuple[torch.Tensor, dict[str, float]]:
+    encoded = model.objects(batch.scenes)
+    scores = model.scores(batch.scenes, batch.ids, batch.grams, encoded)  # (B, K, N)
+    mask = batch.scenes.mask
+    positive = scores.gather(2, batch.target[..., None])[..., 0]  # (B, K)
+    valid = batch.valid
+    # (a) wrong objects: real candidates the sentence does not fit
+    wrong_object = mask[:, None, :] & ~batch.fits & valid[..., None]
+    loss_object = _hinge(positive, scores, wrong_object, hardest)
+    # (b) wrong sentences: another sentence of the picture that does not fit this target
+    k = scores.shape[1]
+    at_target = scores.gather(2, batch.target[:, None, :].expand(-1, k, -1))  # [b, k', k]
+    fits_target = batch.fits.gather(2, batch.target[:, None, :].expand(-1, k, -1))
+    wrong_sentence = (valid[:, :, None] & valid[:, None, :] & ~fits_target).transpose(1, 2)
+    loss_sentence = _hinge(positive, at_target.transpose(1, 2), wrong_sentence, hardest)
+    # (c) a sentence and its clarifying answer together single the target out
+    replies = model.scores(batch.scenes, batch.answer_ids, batch.answer_grams, encoded)
+    n = scores.shape[2]
+    index = batch.answer_of[..., None].expand(-1, -1, n)
+    summed = scores.gather(1, index) + replies  # (B, A, N)
+    target = batch.target.gather(1, batch.answer_of)
+    summed_positive = summed.gather(2, target[..., None])[..., 0]
+    others = mask[:, None, :].expand_as(summed).clone()
+    others.scatter_(2, target[..., None], False)
+    loss_clarified = _hinge(summed_positive, summed, others & batch.answer_valid[..., None],
+                            hardest)
+    # destination: cross-entropy over the four boxes, on the first DESTINATION_SENTENCES
+    # sentences of each picture (an easier task than the target; it needs fewer examples)
+    d = max(1, min(k, DESTINATION_SENTENCES))
+    b, length = batch.ids.shape[0], batch.ids.shape[2]
+    logits = model.destination_logits(batch.ids[:, :d].reshape(b * d, length),
+                                      batch.grams[:, :d].reshape(b * d, length, -1),
+                                      batch.quadrant[:, :d].reshape(-1))
+    ce = F.cross_entropy(logits, batch.destination[:, :d].reshape(-1), reduction="none")
+    picked = valid[:, :d].reshape(-1)
+    loss_destination = (ce * picked).sum() / picked.sum().clamp(min=1)
+    total = loss_object + loss_sentence + loss_clarified + 0.5 * loss_destination
+    parts = {"object": loss_object, "sentence": loss_sentence, "clarified": loss_clarified,
+             "destination": loss_destination}
+    return total, {k: float(v.detach()) for k, v in parts.items()}
+
+
+# --- evaluation ---------------------------------------------------------------------
+
+
+@torch.no_grad()
+def evaluate(model: Listener, vocab: Vocabulary, scenes: list[Scene],
+             margin: float = MARGIN) -> dict[str, float]:
+    """Figures on ground-truth boxes: target top-1 (all, unique-only), destination, the
+    share judged ambiguous at `margin`, and top-1 after one clarifying answer."""
+    was_training = model.training
+    model.eval()
+    hits = unique_hits = unique = dest_hits = ambiguous = clarified_hits = total = 0
+    for scene in scenes:
+        batch = collate([scene_features(scene.rgb, scene.heights.astype(np.float32),
+                                        scene.boxes)])
+        encoded = model.objects(batch)
+        texts = [s.text for s in scene.sentences]
+        ids, grams = vocab.encode(texts)
+        scores = model.scores(batch, ids[None], grams[None], encoded)[0]
+        quadrant = scene_quadrants(scene)
+        best = scores.argmax(-1)
+        logits = model.destination_logits(ids, grams, quadrant[best])
+        for j, s in enumerate(scene.sentences):
+            row = scores[j]
+            hit = int(best[j]) == s.target
+            hits += hit
+            total += 1
+            if s.unique:
+                unique += 1
+                unique_hits += hit
+            dest_hits += int(logits[j].argmax()) == s.destination
+            judged = int((row >= row.max() - margin).sum()) > 1
+            ambiguous += judged
+            if judged and s.answers:
+                a_ids, a_grams = vocab.encode([s.answers[0]])
+                reply = model.scores(batch, a_ids[None], a_grams[None], encoded)[0, 0]
+                hit = int((row + reply).argmax()) == s.target
+            clarified_hits += hit
+    model.train(was_training)
+    n = max(1, total)
+    return {"top1": hits / n, "top1_unique": unique_hits / max(1, unique),
+            "destination": dest_hits / n, "ambiguous": ambiguous / n,
+            "clarified": clarified_hits / n}
+
+
+def scene_quadrants(scene: Scene) -> torch.Tensor:
+    height, width = scene.rgb.shape[:2]
+    cx = (scene.boxes[:, 0] + scene.boxes[:, 2] / 2) >= width / 2
+    cy = (scene.boxes[:, 1] + scene.boxes[:, 3] / 2) >= height / 2
+    return torch.from_numpy(2 * cy.astype(np.int64) + cx.astype(np.int64))
+
+
+# --- the loop -----------------------------------------------------------------------
+
+
+def _device() -> torch.device:
+    if torch.cuda.is_available():
+        return torch.device("cuda")
+    if not os.environ.get("OMP_NUM_THREADS"):  # an explicit thread budget wins
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
+        torch.set_num_threads(max(1, cores))
+    return torch.device("cpu")
+
+
+def _save(path: Path, state: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_suffix(path.suffix + ".partial")
+    torch.save(state, partial)
+    partial.replace(path)  # atomic: a killed run keeps the last whole checkpoint
+
+
+def _validate(options: GrounderTrainOptions) -> None:
+    if options.epochs < 1 or options.scenes_per_batch < 1 or options.sentences_per_scene < 1:
+        raise TrainingError("--epochs, --scenes-per-batch and --sentences-per-scene must be "
+                            "at least 1")
+    if not (Path(options.data) / "train").is_dir():
+        raise TrainingError(f"{options.data}/train: no such folder; make training data with "
+                            f"`saypick data generate --out {options.data} --split train`")
+
+
+def train(options: GrounderTrainOptions, log: Any = None) -> dict[str, Any]:
+    """Train (or resume) and return the last checkpoint's contents."""
+    _validate(options)
+    out = Path(options.out)
+    device = _device()
+    scenes = load_split(Path(options.data) / "train", options.min_pixels, options.max_scenes,
+                        options.progress)
+    val_dir = Path(options.data) / "val"
+    val = load_split(val_dir, options.min_pixels, 60, options.progress) \
+        if val_dir.is_dir() else []
+    state: dict[str, Any] | None = None
+    if options.resume and out.is_file():
+        state = torch.load(out, map_location="cpu", weights_only=False)
+        vocab = Vocabulary(state["vocab"])
+        config = ListenerConfig(**state["config"])
+    else:
+        texts = [t for sc in scenes for s in sc.sentences for t in [s.text, *s.answers]]
+        vocab = Vocabulary.build(texts)
+        config = ListenerConfig(vocab_size=len(vocab))
+    torch.manual_seed(options.seed)
+    model = Listener(config).to(device)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=options.lr,
+                                  weight_decay=options.weight_decay)
+    history: list[dict[str, Any]] = []
+    start_epoch = 0
+    if state is not None:
+        model.load_state_dict(state["model"])
+        if state.get("optimizer"):
+            optimizer.load_state_dict(state["optimizer"])
+        history, start_epoch = list(state.get("history", [])), int(state["epoch"])
+    steps_per_epoch = math.ceil(len(scenes) / options.scenes_per_batch)
+    total_steps = steps_per_epoch * options.epochs
+    started = time.perf_counter()
+    for epoch in range(start_epoch, options.epochs):
+        if options.max_minutes is not None and history:
+            per_epoch = history[-1]["seconds"]
+            if time.perf_counter() - started + per_epoch > 60 * options.max_minutes:
+                break
+        t0 = time.perf_counter()
+        rng = np.random.default_rng([options.seed, epoch])
+        torch.manual_seed(options.seed * 1000 + epoch)
+        order = rng.permutation(len(scenes))
+        model.train()
+        bar = ProgressBar(steps_per_epoch, f"epoch {epoch + 1}/{options.epochs}",
+                          enabled=options.progress)
+        sums: dict[str, float] = {}
+        for step in range(steps_per_epoch):
+            global_step = epoch * steps_per_epoch + step
+            lr = options.lr * min(1.0, (global_step + 1) / 100) * \
+                0.5 * (1 + math.cos(math.pi * global_step / total_steps))
+            for group in optimizer.param_groups:
+                group["lr"] = lr
+            picked = [scenes[i] for i in order[step * options.scenes_per_batch:
+                                                (step + 1) * options.scenes_per_batch]]
+            batch = make_batch(picked, vocab, options.sentences_per_scene, rng, jitter=True)
+            ramp = min(1.0, global_step / (HARDEST_RAMP * steps_per_epoch))
+            loss, parts = batch_loss(model, batch, HARDEST_WEIGHT * ramp)
+            optimizer.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+            optimizer.step()
+            for key, value in {"loss": float(loss.detach()), **parts}.items():
+                sums[key] = sums.get(key, 0.0) + value
+            bar.update(step + 1, loss=sums["loss"] / (step + 1))
+        bar.finish()
+        figures = evaluate(model, vocab, val) if val else {}
+        entry = {"epoch": epoch + 1, **{k: v / steps_per_epoch for k, v in sums.items()},
+                 **{f"val_{k}": v for k, v in figures.items()},
+                 "seconds": time.perf_counter() - t0}
+        history.append(entry)
+        shown = "  ".join(f"{k} {v:.3f}" for k, v in entry.items()
+                          if k not in ("epoch", "seconds"))
+        print(f"epoch {epoch + 1}/{options.epochs}  {shown}  {entry['seconds']:.0f} s",
+              file=log, flush=True)
+        last = epoch + 1 == options.epochs
+        state = {"kind": "listener", "format": CHECKPOINT_FORMAT, "config": config.to_dict(),
+                 "vocab": vocab.words, "model": model.state_dict(), "epoch": epoch + 1,
+                 "epochs": options.epochs, "history": history, "options": asdict(options),
+                 "optimizer": None if last else optimizer.state_dict()}
+        _save(out, state)
+    if state is None:
+        raise TrainingError(f"{out}: nothing trained (already at {start_epoch} epochs)")
+    return state
+
