@@ -24,18 +24,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from orchestrator.app import Runner, scenario_instructions  # noqa: E402
 from orchestrator.config import PluginChoice, load_config  # noqa: E402
 from orchestrator.context import Inbox  # noqa: E402
+from orchestrator.progress import ProgressBar  # noqa: E402
 from orchestrator.scenario import load_scenario  # noqa: E402
 
 PAPER_END_TO_END = 0.731
-
-
-def progress(done: int, total: int, started: float) -> None:
-    width = 30
-    filled = int(width * done / total) if total else width
-    rate = (time.monotonic() - started) / max(done, 1)
-    eta = rate * (total - done)
-    sys.stderr.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {done}/{total}  eta {eta:4.0f}s")
-    sys.stderr.flush()
 
 
 def main() -> int:
@@ -54,9 +46,10 @@ def main() -> int:
     runner = Runner(config, Inbox(), use_bus=False)
     trials = []
     started = time.monotonic()
+    bar = ProgressBar(len(jobs), "pick and place", unit="trial")
     try:
         for n, (scenario, index) in enumerate(jobs):
-            progress(n, len(jobs), started)
+            bar.update(n)
             runner.load_scenario(scenario)
             item = scenario_instructions(scenario)[index]
             runner.ctx.results.clear()
@@ -87,10 +80,10 @@ def main() -> int:
                     "seconds": round(time.monotonic() - t0, 2),
                 }
             )
-        progress(len(jobs), len(jobs), started)
+        bar.update(len(jobs))
     finally:
         runner.close()
-    sys.stderr.write("\n")
+    bar.finish()
 
     n = len(trials)
     ok = sum(t["success"] for t in trials)

@@ -4,8 +4,8 @@ robot_id: sim-1
 
 plugins:
   asr: text
-  detector: sim-oracle
-  grounder: lexical-baseline
+  detector: ssd-objectness   # models/detector.pt (docs/detector.md)
+  grounder: listener         # models/grounder.pt (docs/grounder.md)
   planner: ompl
   robot: pybullet
   feedback: console

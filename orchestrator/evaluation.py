@@ -23,6 +23,7 @@ import numpy as np
 from orchestrator.app import build_plugins, build_scene
 from orchestrator.config import Config, DialogueConfig, PluginChoice, load_config
 from orchestrator.errors import SaypickError
+from orchestrator.progress import ProgressBar
 from orchestrator.registry import PluginRegistry, Plugins
 from orchestrator.scenario import load_scenario, protocol_answer
 from orchestrator.types import (
@@ -36,7 +37,7 @@ from orchestrator.types import (
 )
 from plugins.detector.ssd.metrics import average_precision
 from states.ground import candidates
-from training.generate import ProgressBar, image_boxes
+from training.generate import image_boxes
 from training.instructions import MIN_VISIBLE_PX_512
 
 IOU_RIGHT = 0.5  # a chosen box is the target when it overlaps the target's this much
@@ -316,7 +317,7 @@ def evaluate(scenarios: Sequence[Scenario], config: Config, progress: bool = Fal
              registry: PluginRegistry | None = None) -> EvalResult:
     """Score every instruction of every scenario; see the module docstring."""
     plugins = build_plugins(config, registry, kinds=EVAL_KINDS)
-    bar = ProgressBar(len(scenarios), "eval") if progress else None
+    bar = ProgressBar(len(scenarios), "eval", unit="scene") if progress else None
     records: list[dict[str, Any]] = []
     unique: list[bool] = []
     latencies: list[float] = []

@@ -40,17 +40,13 @@ from plugins.detector.ssd.train import (
     match_anchors,
     train,
 )
-from training.generate import generate
 
 SMALL = 128  # network input side for the tests: fast, and the anchors still fit
 
 
 @pytest.fixture(scope="module")
-def data_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("scenes")
-    generate(root, "train", 6, seed=1, image_size=256, progress=False)
-    (root / "val").symlink_to(root / "train", target_is_directory=True)
-    return root
+def data_root(generated_scenes: Path) -> Path:
+    return generated_scenes
 
 
 @pytest.fixture(scope="module")

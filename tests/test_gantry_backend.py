@@ -5,6 +5,7 @@ through its entry point, and running the same instructions as the arm to the sam
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -18,9 +19,10 @@ from typing import Any
 import numpy as np
 import pybullet as p
 import pytest
+import yaml
 
 from orchestrator.app import Runner, scenario_instructions
-from orchestrator.config import load_config
+from orchestrator.config import PluginChoice, load_config
 from orchestrator.context import Inbox
 from orchestrator.hookspecs import REQUIRED_HOOKS
 from orchestrator.scenario import load_scenario
@@ -94,10 +96,17 @@ def runs(site: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict
     """`saypick run` of the demo on the arm and on the gantry, and of the porous scene on
     the gantry, side by side (each is a separate process)."""
     tmp = tmp_path_factory.mktemp("reports")
+    # both robots with the baseline perception (ground truth + word matching), so any
+    # difference comes from the robot; config/gantry.yaml differs from the default only
+    # in the robot, which test_the_shipped_gantry_config_swaps_only_the_robot checks
+    raw = yaml.safe_load((ROOT / "config" / "baseline.yaml").read_text())
+    raw["plugins"]["robot"] = "gantry"
+    gantry = tmp / "gantry-baseline.yaml"
+    gantry.write_text(yaml.safe_dump(raw))
     jobs = {
-        "arm demo": ("config/default.yaml", "demo.yaml"),
-        "gantry demo": ("config/gantry.yaml", "demo.yaml"),
-        "gantry porous": ("config/gantry.yaml", "porous.yaml"),
+        "arm demo": ("config/baseline.yaml", "demo.yaml"),
+        "gantry demo": (str(gantry), "demo.yaml"),
+        "gantry porous": (str(gantry), "porous.yaml"),
     }
     started = {
         name: (_start(site, config, scenario, tmp / f"{name}.json"), tmp / f"{name}.json")
@@ -110,6 +119,14 @@ def runs(site: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict
         results[name] = {"rc": process.returncode, "stdout": stdout, "stderr": stderr,
                          "report": json.loads(report.read_text())}
     return results
+
+
+def test_the_shipped_gantry_config_swaps_only_the_robot() -> None:
+    default = yaml.safe_load((ROOT / "config" / "default.yaml").read_text())
+    gantry = yaml.safe_load((ROOT / "config" / "gantry.yaml").read_text())
+    assert gantry["plugins"].pop("robot") == "gantry"
+    assert default["plugins"].pop("robot") == "pybullet"
+    assert gantry == default
 
 
 def outcomes(report: dict) -> list[str]:
@@ -303,7 +320,9 @@ def test_an_abort_while_carrying_puts_the_can_back_where_it_was_picked(
     """The machine's safe stop (retracing the trajectories backwards) on the gantry, run
     in this process: the plugin registry finds the package on sys.path like any other."""
     scenario = load_scenario(SCENARIOS / "demo.yaml")
-    runner = Runner(load_config(ROOT / "config" / "gantry.yaml"),
+    baseline = load_config(ROOT / "config" / "baseline.yaml")
+    plugins = {**baseline.plugins, "robot": PluginChoice("gantry", {})}
+    runner = Runner(dataclasses.replace(baseline, plugins=plugins),
                     Inbox(scenario_instructions(scenario)[:1]), use_bus=False)
     robot = runner.plugins.instances["robot"]
     assert isinstance(robot, gantry.GantryRobot)

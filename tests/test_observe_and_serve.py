@@ -28,7 +28,8 @@ def free_port() -> int:
 
 
 def write_config(tmp_path: Path, robot_id: str) -> tuple[Path, int]:
-    raw = yaml.safe_load((ROOT / "config" / "default.yaml").read_text())
+    # the baseline perception (ground truth + word matching): dialogue is predictable
+    raw = yaml.safe_load((ROOT / "config" / "baseline.yaml").read_text())
     port = free_port()
     raw["robot_id"] = robot_id
     raw["bus"]["listen"] = [f"tcp/127.0.0.1:{port}"]

@@ -20,10 +20,13 @@ from orchestrator.scenario import load_scenario
 from orchestrator.types import Utterance
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples" / "scenarios"
+# The robot, planner and state machine are under test here, not perception: the baseline
+# configuration's ground-truth boxes and word matching make every dialogue predictable.
+BASELINE = Path(__file__).resolve().parents[1] / "config" / "baseline.yaml"
 
 
 def config(**changes: Any):  # type: ignore[no-untyped-def]
-    base = load_config()
+    base = load_config(BASELINE)
     return dataclasses.replace(base, **changes)
 
 
@@ -104,7 +107,7 @@ def test_a_porous_target_fails_the_pressure_check_and_is_never_placed() -> None:
 
 
 def test_retries_are_configurable() -> None:
-    cfg = config(task=dataclasses.replace(load_config().task, pick_retries=0))
+    cfg = config(task=dataclasses.replace(load_config(BASELINE).task, pick_retries=0))
     scenario = load_scenario(EXAMPLES / "porous.yaml")
     _, rec, report = run_scenario("porous.yaml", cfg, scenario_instructions(scenario)[:1])
     assert report["instructions"][0]["outcome"] == "grasp_failed"
@@ -129,7 +132,7 @@ def test_still_ambiguous_after_the_last_clarification_gives_up_and_says_so() -> 
 
 
 def test_a_failed_plan_reports_and_listens_again() -> None:
-    base = load_config()
+    base = load_config(BASELINE)
     plugins = dict(base.plugins)
     # a clearance no motion can keep: the real planner has to refuse
     plugins["planner"] = PluginChoice("ompl", {"collision_margin_m": 0.6})
@@ -162,7 +165,7 @@ class BrokenProvider:
 def test_a_plugin_exception_goes_to_fault_with_the_reason() -> None:
     registry = PluginRegistry.discover()
     registry.add_provider(BrokenProvider(), origin="tests")
-    plugins = dict(load_config().plugins)
+    plugins = dict(load_config(BASELINE).plugins)
     plugins["grounder"] = PluginChoice("broken")
     _, rec, report = run_scenario("demo.yaml", config(plugins=plugins), registry=registry)
     assert rec.transitions[-1] == ("ground", "fail", "fault")

@@ -20,7 +20,6 @@ from __future__ import annotations
 import io
 import json
 import multiprocessing
-import sys
 import time
 import zipfile
 from dataclasses import dataclass
@@ -31,6 +30,7 @@ import cv2
 import numpy as np
 import yaml
 
+from orchestrator.progress import ProgressBar
 from orchestrator.scenario import parse_scenario
 from orchestrator.types import Scenario
 from training.instructions import Scene, generate_instructions, observe_scene
@@ -196,30 +196,6 @@ def _work(index: int) -> SceneResult:
     return _worker.write(index)
 
 
-class ProgressBar:
-    """A one-line progress bar on stderr: count, seconds per scene, time left."""
-
-    def __init__(self, total: int, label: str, stream: Any = None, width: int = 30) -> None:
-        self.total, self.label, self.width = total, label, width
-        self.stream = stream if stream is not None else sys.stderr
-        self.start = time.perf_counter()
-        self.done = 0
-
-    def update(self, done: int) -> None:
-        self.done = done
-        elapsed = time.perf_counter() - self.start
-        rate = elapsed / done if done else 0.0
-        filled = int(self.width * done / max(1, self.total))
-        left = rate * (self.total - done)
-        self.stream.write(f"\r{self.label} [{'#' * filled}{'.' * (self.width - filled)}] "
-                          f"{done}/{self.total}  {rate:.2f} s/scene  {left / 60:.1f} min left ")
-        self.stream.flush()
-
-    def finish(self) -> None:
-        self.stream.write("\n")
-        self.stream.flush()
-
-
 def generate(out_dir: str | Path, split: str, scenes: int, seed: int = 0,
              image_size: int = 512, start: int = 0, workers: int = 1,
              progress: bool = True) -> dict[str, Any]:
@@ -230,7 +206,7 @@ def generate(out_dir: str | Path, split: str, scenes: int, seed: int = 0,
     if scenes < 1 or workers < 1 or start < 0:
         raise ValueError("scenes and workers must be at least 1, start at least 0")
     indices = list(range(start, start + scenes))
-    bar = ProgressBar(scenes, f"{split}") if progress else None
+    bar = ProgressBar(scenes, f"{split}", unit="scene") if progress else None
     results: list[SceneResult] = []
     t0 = time.perf_counter()
     if workers == 1:

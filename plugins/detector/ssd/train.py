@@ -20,7 +20,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -32,6 +31,7 @@ import torch
 from torch.nn import functional as F
 
 from orchestrator.errors import SaypickError
+from orchestrator.progress import ProgressBar
 from plugins.detector.ssd.detect import (
     CHECKPOINT_FORMAT,
     depth_tensor,
@@ -288,30 +288,6 @@ def evaluate_ap50(model: SSDObjectness, scenes: SceneSet, device: torch.device,
 # --- the loop -----------------------------------------------------------------------
 
 
-class Progress:
-    """A one-line progress bar on stderr: steps, running loss, seconds per step, time left."""
-
-    def __init__(self, total: int, label: str, enabled: bool = True, width: int = 24) -> None:
-        self.total, self.label, self.width, self.enabled = total, label, width, enabled
-        self.start = time.perf_counter()
-
-    def update(self, done: int, loss: float) -> None:
-        if not self.enabled:
-            return
-        elapsed = time.perf_counter() - self.start
-        rate = elapsed / done if done else 0.0
-        filled = int(self.width * done / max(1, self.total))
-        sys.stderr.write(f"\r{self.label} [{'#' * filled}{'.' * (self.width - filled)}] "
-                         f"{done}/{self.total} loss {loss:.3f}  {rate:.2f} s/step  "
-                         f"{rate * (self.total - done) / 60:.1f} min left ")
-        sys.stderr.flush()
-
-    def finish(self) -> None:
-        if self.enabled:
-            sys.stderr.write("\n")
-            sys.stderr.flush()
-
-
 def _device() -> torch.device:
     if torch.cuda.is_available():
         return torch.device("cuda")
@@ -427,7 +403,8 @@ def train(options: TrainOptions, log: Any = None) -> dict[str, Any]:
         generator = torch.Generator().manual_seed(options.seed * 100_003 + epoch)
         order = torch.randperm(len(train_set), generator=generator)
         model.train()
-        bar = Progress(steps_per_epoch, f"epoch {epoch + 1}/{options.epochs}", options.progress)
+        bar = ProgressBar(steps_per_epoch, f"epoch {epoch + 1}/{options.epochs}",
+                          enabled=options.progress)
         totals = np.zeros(3)
         for step in range(steps_per_epoch):
             index = order[step * options.batch_size:(step + 1) * options.batch_size]
@@ -445,7 +422,7 @@ def train(options: TrainOptions, log: Any = None) -> dict[str, Any]:
             torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
             optimizer.step()
             totals += (float(loss.detach()), box_loss, cls_loss)
-            bar.update(step + 1, totals[0] / (step + 1))
+            bar.update(step + 1, loss=totals[0] / (step + 1))
         bar.finish()
         mean = totals / steps_per_epoch
         ap50 = evaluate_ap50(model, val_set, device) if val_set is not None else None

@@ -293,8 +293,8 @@ def batch_loss(model: Listener, batch: Batch,
     picked = valid[:, :d].reshape(-1)
     loss_destination = (ce * picked).sum() / picked.sum().clamp(min=1)
     total = loss_object + loss_sentence + loss_clarified + 0.5 * loss_destination
-    parts = {"object": loss_object, "sentence": loss_sentence, "clarified": loss_clarified,
-             "destination": loss_destination}
+    parts = {"object": loss_object, "sentence": loss_sentence,
+             "clarified": loss_clarified, "destination": loss_destination}
     return total, {k: float(v.detach()) for k, v in parts.items()}
 
 
@@ -302,44 +302,70 @@ def batch_loss(model: Listener, batch: Batch,
 
 
 @torch.no_grad()
-def evaluate(model: Listener, vocab: Vocabulary, scenes: list[Scene],
-             margin: float = MARGIN) -> dict[str, float]:
-    """Figures on ground-truth boxes: target top-1 (all, unique-only), destination, the
-    share judged ambiguous at `margin`, and top-1 after one clarifying answer."""
+def score_split(model: Listener, vocab: Vocabulary, scenes: list[Scene]) -> list[dict[str, Any]]:
+    """Per sentence, on ground-truth boxes: its scores, its first answer's scores (or
+    None), the target, whether it was written ambiguous, and the destination guess."""
     was_training = model.training
     model.eval()
-    hits = unique_hits = unique = dest_hits = ambiguous = clarified_hits = total = 0
+    rows = []
     for scene in scenes:
         batch = collate([scene_features(scene.rgb, scene.heights.astype(np.float32),
                                         scene.boxes)])
         encoded = model.objects(batch)
-        texts = [s.text for s in scene.sentences]
-        ids, grams = vocab.encode(texts)
+        ids, grams = vocab.encode([s.text for s in scene.sentences])
         scores = model.scores(batch, ids[None], grams[None], encoded)[0]
-        quadrant = scene_quadrants(scene)
         best = scores.argmax(-1)
-        logits = model.destination_logits(ids, grams, quadrant[best])
+        logits = model.destination_logits(ids, grams, scene_quadrants(scene)[best])
+        answered = [j for j, s in enumerate(scene.sentences) if s.answers]
+        replies = {}
+        if answered:
+            a_ids, a_grams = vocab.encode([scene.sentences[j].answers[0] for j in answered])
+            reply_scores = model.scores(batch, a_ids[None], a_grams[None], encoded)[0]
+            replies = dict(zip(answered, reply_scores, strict=True))
         for j, s in enumerate(scene.sentences):
-            row = scores[j]
-            hit = int(best[j]) == s.target
-            hits += hit
-            total += 1
-            if s.unique:
-                unique += 1
-                unique_hits += hit
-            dest_hits += int(logits[j].argmax()) == s.destination
-            judged = int((row >= row.max() - margin).sum()) > 1
-            ambiguous += judged
-            if judged and s.answers:
-                a_ids, a_grams = vocab.encode([s.answers[0]])
-                reply = model.scores(batch, a_ids[None], a_grams[None], encoded)[0, 0]
-                hit = int((row + reply).argmax()) == s.target
-            clarified_hits += hit
+            rows.append({"scores": scores[j], "reply": replies.get(j), "target": s.target,
+                         "unique": s.unique, "destination_hit":
+                         int(logits[j].argmax()) == s.destination})
     model.train(was_training)
-    n = max(1, total)
-    return {"top1": hits / n, "top1_unique": unique_hits / max(1, unique),
-            "destination": dest_hits / n, "ambiguous": ambiguous / n,
-            "clarified": clarified_hits / n}
+    return rows
+
+
+def summarize_margin(rows: list[dict[str, Any]], margin: float) -> dict[str, float]:
+    """The margin rule's figures: top-1, the share judged ambiguous, how often it asks
+    about sentences written unique / ambiguous, and top-1 after one answer."""
+    def share(flags: list[bool]) -> float:
+        return sum(flags) / len(flags) if flags else float("nan")
+
+    hits, judged, clarified = [], [], []
+    for r in rows:
+        row = r["scores"]
+        hit = int(row.argmax()) == r["target"]
+        ask = int((row >= row.max() - margin).sum()) > 1
+        hits.append(hit)
+        judged.append(ask)
+        if ask and r["reply"] is not None:
+            hit = int((row + r["reply"]).argmax()) == r["target"]
+        clarified.append(hit)
+    unique = [r["unique"] for r in rows]
+    return {
+        "top1": share(hits),
+        "top1_unique": share([h for h, u in zip(hits, unique, strict=True) if u]),
+        "destination": share([r["destination_hit"] for r in rows]),
+        "ambiguous": share(judged),
+        "asks_unique": share([a for a, u in zip(judged, unique, strict=True) if u]),
+        "asks_ambiguous": share([a for a, u in zip(judged, unique, strict=True) if not u]),
+        "top1_judged_unambiguous": share([h for h, a in zip(hits, judged, strict=True)
+                                          if not a]),
+        "clarified": share(clarified),
+    }
+
+
+def evaluate(model: Listener, vocab: Vocabulary, scenes: list[Scene],
+             margin: float = MARGIN) -> dict[str, float]:
+    """The per-epoch validation figures (ground-truth boxes, the given margin)."""
+    figures = summarize_margin(score_split(model, vocab, scenes), margin)
+    keep = ("top1", "top1_unique", "destination", "ambiguous", "clarified")
+    return {k: figures[k] for k in keep}
 
 
 def scene_quadrants(scene: Scene) -> torch.Tensor:

@@ -1,0 +1,31 @@
+# The baseline perception: the simulator's ground-truth boxes (sim-oracle) and the
+# word-matching grounder (lexical-baseline); everything else as config/default.yaml.
+# `saypick eval --config config/baseline.yaml ...` gives the figures the learned models
+# are compared with.
+robot_id: sim-1
+
+plugins:
+  asr: text
+  detector: sim-oracle
+  grounder: lexical-baseline
+  planner: ompl
+  robot: pybullet
+  feedback: console
+
+dialogue:
+  max_clarifications: 2   # ask at most this often before giving up on an instruction
+  object_margin: 0.1      # candidates within this of the best target score are "ambiguous"
+  box_margin: 0.1         # likewise for destination boxes
+
+task:
+  pick_retries: 1               # re-tries after a failed pressure check
+  pressure_threshold_kpa: -30.0 # a held object reads below this (vacuum is negative)
+  seal_timeout_s: 1.0           # how long the cup may take to seal
+  release_wait_s: 0.5
+
+bus:
+  enabled: true
+  mode: peer
+  listen: ["tcp/127.0.0.1:7557"]   # loopback only
+  connect: []
+  multicast_scouting: false        # multicast fails in containers and CI

@@ -1,0 +1,138 @@
+"""The listener grounder: it trains on generated scenes (loss falls, checkpoints resume),
+the shipped model loads and reads instructions it was never shown, clarifications add
+up, and misuse is a clear error."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from orchestrator.types import BBox, CameraFrame, Detection
+from plugins.grounder.listener import ListenerGrounder
+from plugins.grounder.listener.model import Listener, ListenerConfig
+from plugins.grounder.listener.text import Vocabulary, tokenize, word_ngrams
+from plugins.grounder.listener.train import (
+    GrounderTrainOptions,
+    TrainingError,
+    batch_loss,
+    load_split,
+    make_batch,
+    train,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+SHIPPED = ROOT / "models" / "grounder.pt"
+
+
+def test_a_misspelt_word_shares_most_of_its_spelling_with_the_word() -> None:
+    assert tokenize("Put the RED can, please!") == ["put", "the", "red", "can", "please"]
+    right, typo = set(word_ngrams("yellow")), set(word_ngrams("yelow"))
+    assert len(right & typo) >= len(typo) / 2
+    vocab = Vocabulary.build(["the red can", "the red box"], min_count=2)
+    ids, grams = vocab.encode(["the crimson can"])
+    assert ids[0, 1] == 1  # unseen word: UNK id ...
+    assert (grams[0, 1] > 0).sum() >= 5  # ... but its trigrams are still read
+
+
+def test_loss_falls_when_fitting_a_few_scenes(generated_scenes: Path) -> None:
+    torch.manual_seed(0)
+    torch.set_num_threads(1)
+    scenes = load_split(generated_scenes / "train", progress=False)
+    vocab = Vocabulary.build([s.text for sc in scenes for s in sc.sentences])
+    model = Listener(ListenerConfig(vocab_size=len(vocab)))
+    optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    rng = np.random.default_rng(0)
+    batch = make_batch(scenes[:3], vocab, 16, rng, jitter=False)
+    losses = []
+    for _ in range(25):
+        loss, _ = batch_loss(model, batch, hardest=0.0)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(float(loss.detach()))
+    assert losses[-1] < 0.8 * losses[0]
+
+
+def test_training_writes_a_checkpoint_that_resumes(generated_scenes: Path,
+                                                   tmp_path: Path) -> None:
+    out = tmp_path / "grounder.pt"
+    options = GrounderTrainOptions(data=str(generated_scenes), out=str(out), epochs=1,
+                                   scenes_per_batch=3, sentences_per_scene=8, progress=False)
+    train(options, log=open("/dev/null", "w"))  # noqa: SIM115
+    first = torch.load(out, weights_only=False)
+    assert first["epoch"] == 1 and first["kind"] == "listener"
+    assert {"val_top1", "val_destination", "loss"} <= set(first["history"][0])
+    options.epochs, options.resume = 2, True
+    state = train(options, log=open("/dev/null", "w"))  # noqa: SIM115
+    assert state["epoch"] == 2 and len(state["history"]) == 2
+    assert state["optimizer"] is None  # dropped after the last planned epoch: a small file
+    grounder = ListenerGrounder({"checkpoint": str(out)})
+    assert grounder.listener.meta["epoch"] == 2
+
+
+def test_train_command_refuses_a_folder_without_scenes(tmp_path: Path) -> None:
+    (tmp_path / "train").mkdir()
+    with pytest.raises(TrainingError, match="no scenes"):
+        train(GrounderTrainOptions(data=str(tmp_path), out=str(tmp_path / "g.pt"),
+                                   progress=False))
+    with pytest.raises(TrainingError, match="saypick data generate"):
+        train(GrounderTrainOptions(data=str(tmp_path / "nothing"), progress=False))
+
+
+def test_a_missing_checkpoint_or_a_bad_option_is_a_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="saypick train grounder"):
+        ListenerGrounder({"checkpoint": str(tmp_path / "none.pt")})
+    with pytest.raises(ValueError, match="unknown option 'chekpoint'"):
+        ListenerGrounder({"chekpoint": "x"})
+    junk = tmp_path / "junk.pt"
+    torch.save({"kind": "something else"}, junk)
+    with pytest.raises(ValueError, match="not a listener checkpoint"):
+        ListenerGrounder({"checkpoint": str(junk)})
+
+
+# --- the shipped model ---------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def shipped() -> ListenerGrounder:
+    return ListenerGrounder()  # the default checkpoint: models/grounder.pt
+
+
+def _frame_and_boxes(generated_scenes: Path) -> tuple[CameraFrame, list[Detection], dict]:
+    import cv2
+
+    from orchestrator.types import CameraModel
+
+    record = json.loads(next(iter(sorted((generated_scenes / "train").glob("train-*.json"))))
+                        .read_text())
+    name = record["name"]
+    rgb = cv2.cvtColor(cv2.imread(str(generated_scenes / "train" / f"{name}.png")),
+                       cv2.COLOR_BGR2RGB)
+    depth = np.load(generated_scenes / "train" / f"{name}.depth.npz")["depth"].astype(np.float32)
+    cam = record["camera"]
+    camera = CameraModel(rgb.shape[1], rgb.shape[0], tuple(cam["view_matrix"]),
+                         tuple(cam["projection_matrix"]), cam["near"], cam["far"])
+    objects = [o for o in record["objects"] if o.get("bbox") and o["visible_px"] >= 30]
+    detections = [Detection(BBox(*o["bbox"]), 1.0) for o in objects]
+    return CameraFrame(rgb, depth, camera), detections, record
+
+
+def test_the_shipped_model_scores_every_detection_and_clarifications_add_up(
+        shipped: ListenerGrounder, generated_scenes: Path) -> None:
+    frame, detections, _ = _frame_and_boxes(generated_scenes)
+    first = shipped.grounder_ground(sentences=["the red thing"], frame=frame,
+                                    detections=detections)
+    reply = shipped.grounder_ground(sentences=["the one on the left"], frame=frame,
+                                    detections=detections)
+    both = shipped.grounder_ground(sentences=["the red thing", "the one on the left"],
+                                   frame=frame, detections=detections)
+    assert len(first.object_scores) == len(detections)
+    assert all(-1.0 <= s <= 1.0 for s in first.object_scores)
+    assert np.allclose(both.object_scores,
+                       np.add(first.object_scores, reply.object_scores), atol=1e-5)
+    assert set(first.destination_scores) == {"tl", "tr", "bl", "br"}
+    assert sum(first.destination_scores.values()) == pytest.approx(1.0, abs=1e-5)
