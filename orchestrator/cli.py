@@ -160,33 +160,34 @@ def build_parser() -> argparse.ArgumentParser:
     train = sub.add_parser("train", help="train a model on generated data")
     train_sub = train.add_subparsers(dest="train_command", required=True)
     det = train_sub.add_parser("detector", help="the ssd-objectness detector (docs/detector.md)")
-    det.add_argument("--data", default="data",
-                     help="generated data: DATA/train/, and DATA/val/ for AP50 (default: data)")
-    det.add_argument("--out", default="models/detector.pt", help="checkpoint to write")
-    det.add_argument("--epochs", type=int, default=40, help="epochs in all (default: 40)")
+    _training_arguments(det, "models/detector.pt", 40, "AP50")
     det.add_argument("--batch-size", type=int, default=16)
     det.add_argument("--image-size", type=int, default=384, help="network input side, pixels")
-    det.add_argument("--seed", type=int, default=0)
-    det.add_argument("--resume", action="store_true", help="continue the checkpoint at --out")
-    det.add_argument("--max-minutes", type=float, help="stop before an epoch that would end later")
     det.add_argument("--depth", action=argparse.BooleanOptionalAction, default=True,
                      help="also feed the depth map as a height channel")
-    det.add_argument("--quiet", action="store_true", help="no progress bar")
     det.set_defaults(func=cmd_train_detector)
     gr = train_sub.add_parser("grounder", help="the listener grounder (docs/grounder.md)")
-    gr.add_argument("--data", default="data",
-                    help="generated data: DATA/train/, and DATA/val/ for figures (default: data)")
-    gr.add_argument("--out", default="models/grounder.pt", help="checkpoint to write")
-    gr.add_argument("--epochs", type=int, default=30, help="epochs in all (default: 30)")
+    _training_arguments(gr, "models/grounder.pt", 30, "figures")
     gr.add_argument("--scenes-per-batch", type=int, default=8)
     gr.add_argument("--sentences-per-scene", type=int, default=24)
     gr.add_argument("--max-scenes", type=int, help="train on only the first N scenes")
-    gr.add_argument("--seed", type=int, default=0)
-    gr.add_argument("--resume", action="store_true", help="continue the checkpoint at --out")
-    gr.add_argument("--max-minutes", type=float, help="stop before an epoch that would end later")
-    gr.add_argument("--quiet", action="store_true", help="no progress bar")
     gr.set_defaults(func=cmd_train_grounder)
     return parser
+
+
+def _training_arguments(parser: argparse.ArgumentParser, out: str, epochs: int,
+                        figures: str) -> None:
+    """The options every `saypick train` command shares."""
+    parser.add_argument("--data", default="data", help=f"generated data: DATA/train/, and "
+                        f"DATA/val/ for the per-epoch {figures} (default: data)")
+    parser.add_argument("--out", default=out, help=f"checkpoint to write (default: {out})")
+    parser.add_argument("--epochs", type=int, default=epochs,
+                        help=f"epochs in all (default: {epochs})")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--resume", action="store_true", help="continue the checkpoint at --out")
+    parser.add_argument("--max-minutes", type=float,
+                        help="stop before an epoch that would end later")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def _load(args: argparse.Namespace):  # type: ignore[no-untyped-def]

@@ -21,6 +21,7 @@ from plugins.grounder.listener.train import (
     batch_loss,
     load_split,
     make_batch,
+    resume_path,
     train,
 )
 
@@ -69,7 +70,8 @@ def test_training_writes_a_checkpoint_that_resumes(generated_scenes: Path,
     options.epochs, options.resume = 2, True
     state = train(options, log=open("/dev/null", "w"))  # noqa: SIM115
     assert state["epoch"] == 2 and len(state["history"]) == 2
-    assert state["optimizer"] is None  # dropped after the last planned epoch: a small file
+    assert state["optimizer"] is None  # kept beside the checkpoint, never in it: small files
+    assert not resume_path(out).exists()  # ... and gone after the last planned epoch
     grounder = ListenerGrounder({"checkpoint": str(out)})
     assert grounder.listener.meta["epoch"] == 2
 
@@ -90,7 +92,7 @@ def test_a_missing_checkpoint_or_a_bad_option_is_a_clear_error(tmp_path: Path) -
         ListenerGrounder({"chekpoint": "x"})
     junk = tmp_path / "junk.pt"
     torch.save({"kind": "something else"}, junk)
-    with pytest.raises(ValueError, match="not a listener checkpoint"):
+    with pytest.raises(ValueError, match="not a checkpoint of the listener model"):
         ListenerGrounder({"checkpoint": str(junk)})
 
 

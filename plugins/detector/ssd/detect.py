@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import torch
 
+from orchestrator.checkpoints import read_checkpoint
 from orchestrator.imaging import height_map
 from plugins.detector.ssd.model import (
     DetectorConfig,
@@ -93,12 +94,7 @@ class LoadedDetector:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str = "cpu") -> LoadedDetector:
-        data = torch.load(Path(path), map_location="cpu", weights_only=False)
-        if not isinstance(data, dict) or data.get("kind") != "ssd-objectness":
-            raise ValueError(f"{path}: not an ssd-objectness checkpoint")
-        if data.get("format") != CHECKPOINT_FORMAT:
-            raise ValueError(f"{path}: checkpoint format {data.get('format')!r}, this version "
-                             f"reads format {CHECKPOINT_FORMAT}")
+        data = read_checkpoint(path, "ssd-objectness", CHECKPOINT_FORMAT)
         config = DetectorConfig.from_dict(data["config"])
         model = SSDObjectness(config)
         model.load_state_dict(data["model"])

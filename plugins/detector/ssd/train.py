@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -30,6 +29,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from orchestrator.checkpoints import save_checkpoint, training_device
 from orchestrator.errors import SaypickError
 from orchestrator.progress import ProgressBar
 from plugins.detector.ssd.detect import (
@@ -288,16 +288,6 @@ def evaluate_ap50(model: SSDObjectness, scenes: SceneSet, device: torch.device,
 # --- the loop -----------------------------------------------------------------------
 
 
-def _device() -> torch.device:
-    if torch.cuda.is_available():
-        return torch.device("cuda")
-    if os.environ.get("OMP_NUM_THREADS"):  # an explicit thread budget wins
-        return torch.device("cpu")
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    torch.set_num_threads(max(1, cores or 1))
-    return torch.device("cpu")
-
-
 def _learning_rate(options: TrainOptions, step: int, total_steps: int) -> float:
     """Linear warm-up, then cosine decay to 2% of the peak at the last planned step."""
     warmup = min(300, max(1, total_steps // 20))
@@ -305,13 +295,6 @@ def _learning_rate(options: TrainOptions, step: int, total_steps: int) -> float:
         return options.lr * (step + 1) / warmup
     progress = (step - warmup) / max(1, total_steps - warmup)
     return options.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
-
-
-def _save(path: Path, state: dict[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_name(path.name + ".partial")
-    torch.save(state, partial)
-    partial.replace(path)  # a run killed mid-save keeps the previous checkpoint
 
 
 def _validate(options: TrainOptions) -> None:
@@ -337,7 +320,7 @@ def train(options: TrainOptions, log: Any = None) -> dict[str, Any]:
                             f"{data}/val/ for validation); make them with `saypick data "
                             f"generate --out {data} --split train`")
     out = Path(options.out)
-    device = _device()
+    device = training_device()
 
     checkpoint: dict[str, Any] | None = None
     if options.resume:
@@ -436,7 +419,7 @@ def train(options: TrainOptions, log: Any = None) -> dict[str, Any]:
         say(f"epoch {epoch + 1}/{options.epochs}: loss {mean[0]:.4f} (box {mean[1]:.4f}, "
             f"objectness {mean[2]:.4f}), val AP50 "
             f"{'-' if ap50 is None else f'{ap50:.4f}'}, {seconds:.0f} s")
-        _save(out, {
+        save_checkpoint(out, {
             "format": CHECKPOINT_FORMAT, "kind": "ssd-objectness",
             "config": config.to_dict(), "model": model.state_dict(),
             # a finished run drops the optimizer's moments: the shipped file is a third

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from orchestrator.checkpoints import read_checkpoint
 from orchestrator.imaging import height_map
 from plugins.grounder.listener.features import scene_features
 from plugins.grounder.listener.model import Listener, ListenerConfig
@@ -25,12 +26,7 @@ class LoadedListener:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path) -> LoadedListener:
-        data = torch.load(Path(path), map_location="cpu", weights_only=False)
-        if not isinstance(data, dict) or data.get("kind") != "listener":
-            raise ValueError(f"{path}: not a listener checkpoint")
-        if data.get("format") != CHECKPOINT_FORMAT:
-            raise ValueError(f"{path}: checkpoint format {data.get('format')!r}, this version "
-                             f"reads format {CHECKPOINT_FORMAT}")
+        data = read_checkpoint(path, "listener", CHECKPOINT_FORMAT)
         model = Listener(ListenerConfig(**data["config"]))
         model.load_state_dict(data["model"])
         model.eval()

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -29,6 +28,7 @@ import torch
 import yaml
 from torch.nn import functional as F
 
+from orchestrator.checkpoints import save_checkpoint, training_device
 from orchestrator.errors import SaypickError
 from orchestrator.imaging import height_map
 from orchestrator.progress import ProgressBar
@@ -378,20 +378,19 @@ def scene_quadrants(scene: Scene) -> torch.Tensor:
 # --- the loop -----------------------------------------------------------------------
 
 
-def _device() -> torch.device:
-    if torch.cuda.is_available():
-        return torch.device("cuda")
-    if not os.environ.get("OMP_NUM_THREADS"):  # an explicit thread budget wins
-        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
-        torch.set_num_threads(max(1, cores))
-    return torch.device("cpu")
+def resume_path(out: Path) -> Path:
+    """Where a run keeps the optimizer state until its last planned epoch."""
+    return out.with_name(out.stem + ".resume" + out.suffix)
 
 
-def _save(path: Path, state: dict[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_suffix(path.suffix + ".partial")
-    torch.save(state, partial)
-    partial.replace(path)  # atomic: a killed run keeps the last whole checkpoint
+def _load_resume_state(out: Path, epoch: int) -> dict[str, Any] | None:
+    """The optimizer state saved with the checkpoint's epoch; None (a fresh optimizer)
+    for a finished or copied checkpoint, or one whose state belongs to another epoch."""
+    path = resume_path(out)
+    if not path.is_file():
+        return None
+    saved = torch.load(path, map_location="cpu", weights_only=False)
+    return saved["optimizer"] if saved.get("epoch") == epoch else None
 
 
 def _validate(options: GrounderTrainOptions) -> None:
@@ -407,7 +406,7 @@ def train(options: GrounderTrainOptions, log: Any = None) -> dict[str, Any]:
     """Train (or resume) and return the last checkpoint's contents."""
     _validate(options)
     out = Path(options.out)
-    device = _device()
+    device = training_device()
     scenes = load_split(Path(options.data) / "train", options.min_pixels, options.max_scenes,
                         options.progress)
     val_dir = Path(options.data) / "val"
@@ -430,8 +429,9 @@ def train(options: GrounderTrainOptions, log: Any = None) -> dict[str, Any]:
     start_epoch = 0
     if state is not None:
         model.load_state_dict(state["model"])
-        if state.get("optimizer"):
-            optimizer.load_state_dict(state["optimizer"])
+        saved = state.get("optimizer") or _load_resume_state(out, int(state["epoch"]))
+        if saved:
+            optimizer.load_state_dict(saved)
         history, start_epoch = list(state.get("history", [])), int(state["epoch"])
     steps_per_epoch = math.ceil(len(scenes) / options.scenes_per_batch)
     total_steps = steps_per_epoch * options.epochs
@@ -481,8 +481,15 @@ def train(options: GrounderTrainOptions, log: Any = None) -> dict[str, Any]:
         state = {"kind": "listener", "format": CHECKPOINT_FORMAT, "config": config.to_dict(),
                  "vocab": vocab.words, "model": model.state_dict(), "epoch": epoch + 1,
                  "epochs": options.epochs, "history": history, "options": asdict(options),
-                 "optimizer": None if last else optimizer.state_dict()}
-        _save(out, state)
+                 "optimizer": None}
+        save_checkpoint(out, state)
+        # the optimizer's moments double the file: they go beside it until the last
+        # planned epoch, so the checkpoint itself stays small enough to ship
+        if last:
+            resume_path(out).unlink(missing_ok=True)
+        else:
+            save_checkpoint(resume_path(out), {"optimizer": optimizer.state_dict(),
+                                     "epoch": epoch + 1})
     if state is None:
         raise TrainingError(f"{out}: nothing trained (already at {start_epoch} epochs)")
     return state

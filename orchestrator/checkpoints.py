@@ -1,0 +1,40 @@
+"""What every trained plugin does with its checkpoints and its training device."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+
+def training_device() -> torch.device:
+    """CUDA when present; else the CPU with every core this process may use, unless
+    OMP_NUM_THREADS sets an explicit thread budget."""
+    if torch.cuda.is_available():
+        return torch.device("cuda")
+    if not os.environ.get("OMP_NUM_THREADS"):
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") \
+            else os.cpu_count()
+        torch.set_num_threads(max(1, cores or 1))
+    return torch.device("cpu")
+
+
+def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
+    """Write atomically: a run killed mid-save keeps the previous checkpoint."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(path.name + ".partial")
+    torch.save(state, partial)
+    partial.replace(path)
+
+
+def read_checkpoint(path: str | Path, kind: str, version: int) -> dict[str, Any]:
+    """A checkpoint's contents, after checking it is `kind` in format `version`."""
+    data = torch.load(Path(path), map_location="cpu", weights_only=False)
+    if not isinstance(data, dict) or data.get("kind") != kind:
+        raise ValueError(f"{path}: not a checkpoint of the {kind} model")
+    if data.get("format") != version:
+        raise ValueError(f"{path}: checkpoint format {data.get('format')!r}, this version "
+                         f"reads format {version}")
+    return data
