@@ -38,3 +38,27 @@ def read_checkpoint(path: str | Path, kind: str, version: int) -> dict[str, Any]
         raise ValueError(f"{path}: checkpoint format {data.get('format')!r}, this version "
                          f"reads format {version}")
     return data
+
+
+def resume_path(out: Path) -> Path:
+    """Where a run keeps its optimizer state until its last planned epoch: beside the
+    checkpoint (git-ignored), so the checkpoint itself stays small enough to ship."""
+    return out.with_name(out.stem + ".resume" + out.suffix)
+
+
+def save_resume_state(out: Path, epoch: int, optimizer_state: dict[str, Any] | None) -> None:
+    """Keep the optimizer state of `epoch` beside `out`; None (the last epoch) removes it."""
+    if optimizer_state is None:
+        resume_path(out).unlink(missing_ok=True)
+    else:
+        save_checkpoint(resume_path(out), {"optimizer": optimizer_state, "epoch": epoch})
+
+
+def load_resume_state(out: Path, epoch: int) -> dict[str, Any] | None:
+    """The optimizer state saved with the checkpoint's epoch; None (a fresh optimizer)
+    for a finished or copied checkpoint, or one whose state belongs to another epoch."""
+    path = resume_path(out)
+    if not path.is_file():
+        return None
+    saved = torch.load(path, map_location="cpu", weights_only=False)
+    return saved["optimizer"] if saved.get("epoch") == epoch else None

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from orchestrator.checkpoints import resume_path
 from orchestrator.types import BBox, CameraFrame, Detection
 from plugins.grounder.listener import ListenerGrounder
 from plugins.grounder.listener.model import Listener, ListenerConfig
@@ -21,7 +22,6 @@ from plugins.grounder.listener.train import (
     batch_loss,
     load_split,
     make_batch,
-    resume_path,
     train,
 )
 

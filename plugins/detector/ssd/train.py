@@ -29,7 +29,12 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from orchestrator.checkpoints import save_checkpoint, training_device
+from orchestrator.checkpoints import (
+    load_resume_state,
+    save_checkpoint,
+    save_resume_state,
+    training_device,
+)
 from orchestrator.errors import SaypickError
 from orchestrator.progress import ProgressBar
 from plugins.detector.ssd.detect import (
@@ -347,11 +352,12 @@ def train(options: TrainOptions, log: Any = None) -> dict[str, Any]:
     first_epoch = 0
     if checkpoint is not None:
         model.load_state_dict(checkpoint["model"])
-        if checkpoint.get("optimizer") is not None:
-            optimizer.load_state_dict(checkpoint["optimizer"])
+        saved = checkpoint.get("optimizer") or load_resume_state(out, int(checkpoint["epoch"]))
+        if saved is not None:
+            optimizer.load_state_dict(saved)
         else:
-            say("the checkpoint was finished (no optimizer state kept): the optimizer starts "
-                "afresh")
+            say("no optimizer state kept with the checkpoint (a finished run): the optimizer "
+                "starts afresh")
         history = list(checkpoint.get("history", []))
         first_epoch = int(checkpoint["epoch"])
         if first_epoch >= options.epochs:
@@ -422,13 +428,13 @@ def train(options: TrainOptions, log: Any = None) -> dict[str, Any]:
         save_checkpoint(out, {
             "format": CHECKPOINT_FORMAT, "kind": "ssd-objectness",
             "config": config.to_dict(), "model": model.state_dict(),
-            # a finished run drops the optimizer's moments: the shipped file is a third
-            # of the size, and resuming it later only restarts Adam's averages
-            "optimizer": optimizer.state_dict() if epoch + 1 < options.epochs else None,
+            "optimizer": None,  # beside the file: it would triple the shipped checkpoint
             "epoch": epoch + 1,
             "epochs": options.epochs, "history": history,
             "options": {k: v for k, v in asdict(options).items() if k != "progress"},
         })
+        save_resume_state(out, epoch + 1,
+                          optimizer.state_dict() if epoch + 1 < options.epochs else None)
     done = history[-1]["epoch"] if history else first_epoch
     return {"epoch": done, "history": history,
             "seconds_per_epoch": float(np.mean(epoch_seconds)) if epoch_seconds else None}

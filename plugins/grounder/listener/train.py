@@ -28,7 +28,12 @@ import torch
 import yaml
 from torch.nn import functional as F
 
-from orchestrator.checkpoints import save_checkpoint, training_device
+from orchestrator.checkpoints import (
+    load_resume_state,
+    save_checkpoint,
+    save_resume_state,
+    training_device,
+)
 from orchestrator.errors import SaypickError
 from orchestrator.imaging import height_map
 from orchestrator.progress import ProgressBar
@@ -378,21 +383,6 @@ def scene_quadrants(scene: Scene) -> torch.Tensor:
 # --- the loop -----------------------------------------------------------------------
 
 
-def resume_path(out: Path) -> Path:
-    """Where a run keeps the optimizer state until its last planned epoch."""
-    return out.with_name(out.stem + ".resume" + out.suffix)
-
-
-def _load_resume_state(out: Path, epoch: int) -> dict[str, Any] | None:
-    """The optimizer state saved with the checkpoint's epoch; None (a fresh optimizer)
-    for a finished or copied checkpoint, or one whose state belongs to another epoch."""
-    path = resume_path(out)
-    if not path.is_file():
-        return None
-    saved = torch.load(path, map_location="cpu", weights_only=False)
-    return saved["optimizer"] if saved.get("epoch") == epoch else None
-
-
 def _validate(options: GrounderTrainOptions) -> None:
     if options.epochs < 1 or options.scenes_per_batch < 1 or options.sentences_per_scene < 1:
         raise TrainingError("--epochs, --scenes-per-batch and --sentences-per-scene must be "
@@ -429,7 +419,7 @@ def train(options: GrounderTrainOptions, log: Any = None) -> dict[str, Any]:
     start_epoch = 0
     if state is not None:
         model.load_state_dict(state["model"])
-        saved = state.get("optimizer") or _load_resume_state(out, int(state["epoch"]))
+        saved = state.get("optimizer") or load_resume_state(out, int(state["epoch"]))
         if saved:
             optimizer.load_state_dict(saved)
         history, start_epoch = list(state.get("history", [])), int(state["epoch"])
@@ -483,13 +473,8 @@ def train(options: GrounderTrainOptions, log: Any = None) -> dict[str, Any]:
                  "epochs": options.epochs, "history": history, "options": asdict(options),
                  "optimizer": None}
         save_checkpoint(out, state)
-        # the optimizer's moments double the file: they go beside it until the last
-        # planned epoch, so the checkpoint itself stays small enough to ship
-        if last:
-            resume_path(out).unlink(missing_ok=True)
-        else:
-            save_checkpoint(resume_path(out), {"optimizer": optimizer.state_dict(),
-                                     "epoch": epoch + 1})
+        # the optimizer's moments would triple the file: they go beside it
+        save_resume_state(out, epoch + 1, None if last else optimizer.state_dict())
     if state is None:
         raise TrainingError(f"{out}: nothing trained (already at {start_epoch} epochs)")
     return state
