@@ -39,6 +39,26 @@ def test_a_misspelt_word_shares_most_of_its_spelling_with_the_word() -> None:
     assert (grams[0, 1] > 0).sum() >= 5  # ... but its trigrams are still read
 
 
+def test_appearance_reads_the_raised_object_not_the_floor_around_it() -> None:
+    from orchestrator.scenario import PALETTE
+    from plugins.grounder.listener.features import GEOMETRY_DIM, scene_features
+
+    rgb = np.full((100, 100, 3), 200, np.uint8)  # a light floor
+    heights = np.zeros((100, 100), np.float32)
+    red = (np.array(PALETTE["red"]) * 0.8 * 255).astype(np.uint8)  # red, in shadow
+    rgb[20:40, 10:90], heights[20:40, 10:90] = red, 0.5  # a long red bar
+    rgb[60:80, 40:60], heights[60:80, 40:60] = 30, 1.0  # a black block
+    features = scene_features(rgb, heights, np.array([[5, 15, 90, 30], [35, 55, 30, 30]]))
+    geometry = features.geometry.numpy()
+    assert geometry.shape == (2, GEOMETRY_DIM)
+    votes = geometry[:, 14:25]  # palette votes, in PALETTE order
+    names = list(PALETTE)
+    assert names[votes[0].argmax()] == "red" and votes[0].max() > 0.9
+    assert names[votes[1].argmax()] == "black"
+    elongation = geometry[:, 26]
+    assert elongation[0] < 0.4 < 0.8 < elongation[1]  # the bar is long, the block is not
+
+
 def test_loss_falls_when_fitting_a_few_scenes(generated_scenes: Path) -> None:
     torch.manual_seed(0)
     torch.set_num_threads(1)

@@ -14,9 +14,12 @@ import cv2
 import numpy as np
 import torch
 
+from orchestrator.scenario import PALETTE
+
 CROP = 32  # crop side in pixels fed to the CNN
 CONTEXT = 0.15  # each side of a crop grows by this share of the box: edges and a little ground
-GEOMETRY_DIM = 14
+APPEARANCE_DIM = 11 + 5  # palette colour votes, then shape of the raised part
+GEOMETRY_DIM = 14 + APPEARANCE_DIM
 PAIR_DIM = 8  # continuous pair features, fed to the relation MLP
 INDICATOR_DIM = 8  # 0/1 pair facts counted over the objects a sentence is about
 POOLED_DIM = 25  # the paper's relational features: pooled differences to all others
@@ -52,6 +55,53 @@ class SceneFeatures:
     quadrant: torch.Tensor  # (N,) long: 0 tl, 1 tr, 2 bl, 3 br (BOX_CODES order)
 
 
+_PALETTE = np.array(list(PALETTE.values()), np.float32)  # (11, 3) in [0, 1]
+_PALETTE_T = np.ascontiguousarray(_PALETTE.T)
+_PALETTE_NORM = (_PALETTE ** 2).sum(1)
+
+
+def _appearance(rgb: np.ndarray, heights: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """Per box, from the pixels standing above the floor (the object, not the box bottom
+    around it): the share voting for each palette colour under any shading, the raised
+    share of the box, how elongated the raised part is, and how flat its top is.
+
+    The CNN could learn all of this, but colour and shape words are most of what people
+    say, and these make them learnable in far fewer steps than raw pixels."""
+    out = np.zeros((len(boxes), APPEARANCE_DIM), np.float32)
+    rng = np.random.default_rng(0)  # a fixed pixel sample: the same box reads the same
+    for i, (x, y, w, h) in enumerate(boxes):
+        x0, y0 = max(0, int(x + 0.1 * w)), max(0, int(y + 0.1 * h))
+        x1, y1 = max(x0 + 1, int(x + 0.9 * w)), max(y0 + 1, int(y + 0.9 * h))
+        patch = heights[y0:y1, x0:x1]
+        if not patch.size:
+            continue
+        raised = patch > 0.03  # 4.5 mm above the floor
+        ys, xs = np.nonzero(raised)
+        if len(ys) < 4:
+            ys, xs = np.nonzero(np.ones_like(raised))
+        if len(ys) > 200:
+            pick = rng.choice(len(ys), 200, replace=False)
+            ys, xs = ys[pick], xs[pick]
+        pixels = rgb[y0 + ys, x0 + xs].astype(np.float32) / 255.0
+        # each pixel's best shading of each palette colour, then the closest colour
+        shade = np.clip(pixels @ _PALETTE_T / _PALETTE_NORM, 0.3, 1.3)
+        residual = ((pixels[:, None, :] - shade[..., None] * _PALETTE[None]) ** 2).sum(-1)
+        out[i, :11] = np.bincount(residual.argmin(1), minlength=11) / len(pixels)
+        out[i, 11] = raised.mean()
+        # elongation: minor over major axis of the raised pixels (closed-form 2x2 moments)
+        dx, dy = xs - xs.mean(), ys - ys.mean()
+        a, b, c = (dx * dx).mean(), (dx * dy).mean(), (dy * dy).mean()
+        root = np.sqrt(((a - c) / 2) ** 2 + b * b)
+        major, minor = (a + c) / 2 + root, max((a + c) / 2 - root, 0.0)
+        out[i, 12] = np.sqrt(minor / major) if major > 1e-6 else 1.0
+        tops = np.sort(patch[ys, xs])
+        top = max(float(tops[int(0.9 * (len(tops) - 1))]), 1e-3)
+        out[i, 13] = float(tops.std()) / top
+        out[i, 14] = float(tops.mean()) / top
+        out[i, 15] = float(tops[int(0.1 * (len(tops) - 1))]) / top
+    return out
+
+
 def _box_heights(heights: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     """Per box: the top (90th percentile) and mean height inside its central part."""
     out = np.zeros((len(boxes), 2), np.float32)
@@ -81,7 +131,8 @@ def scene_features(rgb: np.ndarray, heights: np.ndarray, boxes: np.ndarray) -> S
     # where inside its box: 0 at the box's left/top edge, 1 at its right/bottom edge
     u, v = (cx - 0.5 * right) * 2, (cy - 0.5 * low) * 2
     geometry = np.column_stack([cx, cy, w, h, np.log(w / h), size, tops[:, 0], tops[:, 1],
-                                u, v, onehot]).astype(np.float32)
+                                u, v, onehot, _appearance(rgb, heights, boxes)]
+                               ).astype(np.float32)
 
     # pair (i, j): object j relative to object i
     dx = (cx[None, :] - cx[:, None]) / 0.25

@@ -38,6 +38,7 @@ class ListenerConfig:
     joint_dim: int = 128
     relation_dim: int = 32
     word_dropout: float = 0.1
+    geometry_dim: int = GEOMETRY_DIM  # grew when the appearance features were added
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -134,7 +135,7 @@ class Listener(nn.Module):
         self.landmark_query = nn.Linear(t, d)
         self.target_query = nn.Sequential(nn.Linear(t, d), nn.ReLU(), nn.Linear(d, d))
         self.cnn = CropCNN(d)
-        self.geometry = nn.Sequential(nn.Linear(GEOMETRY_DIM, 32), nn.ReLU())
+        self.geometry = nn.Sequential(nn.Linear(config.geometry_dim, 32), nn.ReLU())
         self.object = nn.Sequential(nn.Linear(d + 32 + POOLED_DIM, d), nn.ReLU(),
                                     nn.Linear(d, d))
         self.relation = nn.Sequential(nn.Linear(PAIR_DIM, r), nn.ReLU(), nn.Linear(r, r))
