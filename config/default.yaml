@@ -12,7 +12,8 @@ plugins:
 
 dialogue:
   max_clarifications: 2   # ask at most this often before giving up on an instruction
-  object_margin: 0.1      # candidates within this of the best target score are "ambiguous"
+  object_margin: 0.05     # candidates within this of the best target score are "ambiguous"
+                          # (half the listener's training margin: bench/ambiguity_margin.py)
   box_margin: 0.1         # likewise for destination boxes
 
 task:

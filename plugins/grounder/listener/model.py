@@ -38,7 +38,7 @@ class ListenerConfig:
     joint_dim: int = 128
     relation_dim: int = 32
     word_dropout: float = 0.1
-    geometry_dim: int = GEOMETRY_DIM  # grew when the appearance features were added
+    geometry_dim: int = GEOMETRY_DIM
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -68,7 +68,14 @@ class TextEncoder(nn.Module):
         s, length, g = grams.shape
         gram_vectors = self.grams(grams.reshape(-1, g)).reshape(s, length, -1)
         x = self.words(ids) + gram_vectors
-        hidden, _ = self.lstm(x)
+        # packed: the backward direction must start at each sentence's own last word, or
+        # a sentence would read differently depending on how long its batch-mates are
+        lengths = present.sum(1).clamp(min=1).cpu()
+        packed = nn.utils.rnn.pack_padded_sequence(x, lengths, batch_first=True,
+                                                   enforce_sorted=False)
+        hidden, _ = self.lstm(packed)
+        hidden, _ = nn.utils.rnn.pad_packed_sequence(hidden, batch_first=True,
+                                                     total_length=length)
         weights = self.attention(hidden).masked_fill(~present[..., None], float("-inf"))
         weights = torch.softmax(weights, dim=1)  # over the words, per head
         return torch.einsum("slh,sld->shd", weights, hidden)

@@ -383,29 +383,6 @@ def scene_quadrants(scene: Scene) -> torch.Tensor:
 # --- the loop -----------------------------------------------------------------------
 
 
-def _widened(saved: dict[str, torch.Tensor], model: Listener) -> dict[str, torch.Tensor]:
-    """A checkpoint from before the geometry input grew, with zero weights for the new
-    inputs: the network computes what it did, and training learns to use them."""
-    key = "geometry.0.weight"
-    wanted = model.state_dict()[key].shape
-    if key in saved and saved[key].shape[1] < wanted[1]:
-        grown = torch.zeros(wanted)
-        grown[:, :saved[key].shape[1]] = saved[key]
-        saved = {**saved, key: grown}
-    return saved
-
-
-def _widen_moments(optimizer: torch.optim.Optimizer) -> None:
-    """Zero-pad Adam's moments of any parameter that _widened grew."""
-    for group in optimizer.param_groups:
-        for param in group["params"]:
-            for name, value in optimizer.state.get(param, {}).items():
-                if torch.is_tensor(value) and value.dim() == 2 and value.shape != param.shape:
-                    grown = torch.zeros_like(param)
-                    grown[:, :value.shape[1]] = value
-                    optimizer.state[param][name] = grown
-
-
 def _validate(options: GrounderTrainOptions) -> None:
     if options.epochs < 1 or options.scenes_per_batch < 1 or options.sentences_per_scene < 1:
         raise TrainingError("--epochs, --scenes-per-batch and --sentences-per-scene must be "
@@ -441,11 +418,10 @@ def train(options: GrounderTrainOptions, log: Any = None) -> dict[str, Any]:
     history: list[dict[str, Any]] = []
     start_epoch = 0
     if state is not None:
-        model.load_state_dict(_widened(state["model"], model))
+        model.load_state_dict(state["model"])
         saved = state.get("optimizer") or load_resume_state(out, int(state["epoch"]))
         if saved:
             optimizer.load_state_dict(saved)
-            _widen_moments(optimizer)
         history, start_epoch = list(state.get("history", [])), int(state["epoch"])
     steps_per_epoch = math.ceil(len(scenes) / options.scenes_per_batch)
     total_steps = steps_per_epoch * options.epochs
