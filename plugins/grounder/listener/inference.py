@@ -11,9 +11,8 @@ import torch
 from orchestrator.checkpoints import read_checkpoint
 from orchestrator.imaging import height_map
 from plugins.grounder.listener.features import scene_features
-from plugins.grounder.listener.model import Listener, ListenerConfig
+from plugins.grounder.listener.model import CHECKPOINT_FORMAT, Listener, ListenerConfig, collate
 from plugins.grounder.listener.text import Vocabulary
-from plugins.grounder.listener.train import CHECKPOINT_FORMAT, collate
 
 SURE_DESTINATION = 0.5  # below this the instruction's own box guess yields to the replies
 

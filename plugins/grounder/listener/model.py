@@ -26,8 +26,11 @@ from plugins.grounder.listener.features import (
     INDICATOR_DIM,
     PAIR_DIM,
     POOLED_DIM,
+    SceneFeatures,
 )
 from plugins.grounder.listener.text import NGRAM_BUCKETS
+
+CHECKPOINT_FORMAT = 1  # what a saved listener holds; bump when its layout changes
 
 
 @dataclass
@@ -113,6 +116,24 @@ class SceneBatch:
     pairs: torch.Tensor  # (B, N, N, PAIR_DIM)
     indicators: torch.Tensor  # (B, N, N, INDICATOR_DIM)
     mask: torch.Tensor  # (B, N) bool: a real candidate
+
+
+def collate(features: list[SceneFeatures]) -> SceneBatch:
+    """Pad B pictures' features to the most candidates among them."""
+    b, n = len(features), max(len(f.quadrant) for f in features)
+    first = features[0]
+    crops = torch.zeros(b, n, *first.crops.shape[1:])
+    geometry = torch.zeros(b, n, first.geometry.shape[1])
+    pooled = torch.zeros(b, n, first.pooled.shape[1])
+    pairs = torch.zeros(b, n, n, first.pairs.shape[2])
+    indicators = torch.zeros(b, n, n, first.indicators.shape[2])
+    mask = torch.zeros(b, n, dtype=torch.bool)
+    for i, f in enumerate(features):
+        m = len(f.quadrant)
+        crops[i, :m], geometry[i, :m], pooled[i, :m] = f.crops, f.geometry, f.pooled
+        pairs[i, :m, :m], indicators[i, :m, :m] = f.pairs, f.indicators
+        mask[i, :m] = True
+    return SceneBatch(crops, geometry, pooled, pairs, indicators, mask)
 
 
 def masked_softmax(logits: torch.Tensor, mask: torch.Tensor, dim: int) -> torch.Tensor:

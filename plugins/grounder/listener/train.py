@@ -38,11 +38,16 @@ from orchestrator.errors import SaypickError
 from orchestrator.imaging import height_map
 from orchestrator.progress import ProgressBar
 from orchestrator.types import BOX_CODES
-from plugins.grounder.listener.features import SceneFeatures, scene_features
-from plugins.grounder.listener.model import Listener, ListenerConfig, SceneBatch
+from plugins.grounder.listener.features import scene_features
+from plugins.grounder.listener.model import (
+    CHECKPOINT_FORMAT,
+    Listener,
+    ListenerConfig,
+    SceneBatch,
+    collate,
+)
 from plugins.grounder.listener.text import Vocabulary
 
-CHECKPOINT_FORMAT = 1
 MARGIN = 0.1  # the paper's training margin; the ambiguity margins are measured against it
 DESTINATION_SENTENCES = 8  # per picture and step, for the destination classifier
 HARDEST_WEIGHT = 0.5  # of the hardest wrong pair's hinge, reached after HARDEST_RAMP epochs
@@ -163,24 +168,6 @@ def jitter_boxes(boxes: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     w = w * np.exp(rng.normal(0, 0.08, len(boxes)))
     h = h * np.exp(rng.normal(0, 0.08, len(boxes)))
     return np.column_stack([cx - w / 2, cy - h / 2, w, h]).astype(np.float32)
-
-
-def collate(features: list[SceneFeatures]) -> SceneBatch:
-    """Pad B pictures' features to the most candidates among them."""
-    b, n = len(features), max(len(f.quadrant) for f in features)
-    first = features[0]
-    crops = torch.zeros(b, n, *first.crops.shape[1:])
-    geometry = torch.zeros(b, n, first.geometry.shape[1])
-    pooled = torch.zeros(b, n, first.pooled.shape[1])
-    pairs = torch.zeros(b, n, n, first.pairs.shape[2])
-    indicators = torch.zeros(b, n, n, first.indicators.shape[2])
-    mask = torch.zeros(b, n, dtype=torch.bool)
-    for i, f in enumerate(features):
-        m = len(f.quadrant)
-        crops[i, :m], geometry[i, :m], pooled[i, :m] = f.crops, f.geometry, f.pooled
-        pairs[i, :m, :m], indicators[i, :m, :m] = f.pairs, f.indicators
-        mask[i, :m] = True
-    return SceneBatch(crops, geometry, pooled, pairs, indicators, mask)
 
 
 def _encode_grid(vocab: Vocabulary, texts: list[list[str]]) -> tuple[torch.Tensor, torch.Tensor]:
