@@ -24,3 +24,7 @@ class ScenarioError(SaypickError):
 
 class PluginError(SaypickError):
     """A plugin is unknown, of the wrong kind, broken, or incomplete."""
+
+
+class TrainingError(SaypickError):
+    """Training data or options break a rule."""

@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 import yaml
 
+from orchestrator.errors import TrainingError
 from orchestrator.progress import ProgressBar
 from orchestrator.scenario import parse_scenario
 from orchestrator.types import Scenario
@@ -194,6 +195,31 @@ def _init_worker(out_dir: str, split: str, seed: int, image_size: int) -> None:
 def _work(index: int) -> SceneResult:
     assert _worker is not None
     return _worker.write(index)
+
+
+def scene_records(folder: str | Path) -> list[Path]:
+    """The `NAME.json` records of a split folder written by `generate`, in scene order;
+    a folder without any is a TrainingError saying how to make them."""
+    folder = Path(folder)
+    records = sorted(p for p in folder.glob("*.json") if not p.name.startswith("manifest-"))
+    if not records:
+        raise TrainingError(f"{folder}: no scenes (NAME.json + NAME.png) here; make some with "
+                            f"`saypick data generate --split {folder.name}`")
+    return records
+
+
+def read_depth(path: Path, scene: str) -> np.ndarray:
+    """A scene's `NAME.depth.npz` (metres, key 'depth'), or a TrainingError naming it."""
+    if not path.is_file():
+        raise TrainingError(f"{path}: missing depth map for {scene} (every scene needs "
+                            f"NAME.depth.npz beside it, as `saypick data generate` writes; "
+                            f"the detector trains on RGB only with --no-depth)")
+    try:
+        with np.load(path) as archive:
+            return archive["depth"]
+    except (OSError, ValueError, KeyError) as exc:
+        raise TrainingError(f"{path}: unreadable depth map for {scene} (expected an .npz "
+                            f"with key 'depth'): {exc}") from exc
 
 
 def generate(out_dir: str | Path, split: str, scenes: int, seed: int = 0,

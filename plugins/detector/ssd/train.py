@@ -35,7 +35,7 @@ from orchestrator.checkpoints import (
     save_resume_state,
     training_device,
 )
-from orchestrator.errors import SaypickError
+from orchestrator.errors import TrainingError
 from orchestrator.progress import ProgressBar
 from plugins.detector.ssd.detect import (
     CHECKPOINT_FORMAT,
@@ -54,16 +54,13 @@ from plugins.detector.ssd.model import (
     encode,
     xyxy_to_cxcywh,
 )
+from training.generate import read_depth, scene_records
 
 POS_IOU, NEG_IOU = 0.5, 0.4
 NEG_PER_POS = 3
 EVAL_SCORE_THRESHOLD = 0.05  # AP needs the low-scored tail of the ranking too
 EVAL_NMS_IOU = 0.45
 HEIGHT_NOISE = 0.01  # sd of the noise added to the height channel, in height units
-
-
-class TrainingError(SaypickError):
-    """Training data or options break a rule."""
 
 
 @dataclass
@@ -107,28 +104,12 @@ class SceneSet:
                              None if self.heights is None else self.heights[index])
 
 
-def _load_depth(path: Path, scene: str) -> np.ndarray:
-    if not path.is_file():
-        raise TrainingError(f"{path}: missing depth map for {scene} (training with depth "
-                            f"needs NAME.depth.npz next to each scene; use --no-depth to "
-                            f"train on RGB only)")
-    try:
-        with np.load(path) as archive:
-            return archive["depth"]
-    except (OSError, ValueError, KeyError) as exc:
-        raise TrainingError(f"{path}: unreadable depth map for {scene} (expected an .npz "
-                            f"with key 'depth'): {exc}") from exc
-
-
 def load_scenes(folder: str | Path, image_size: int, min_pixels: int = 30,
                 depth: bool = False) -> SceneSet:
     """Every `NAME.json` + `NAME.png` pair of a generated split folder, with `depth` also
     its `NAME.depth.npz` as a height map."""
     folder = Path(folder)
-    records = sorted(p for p in folder.glob("*.json") if not p.name.startswith("manifest-"))
-    if not records:
-        raise TrainingError(f"{folder}: no scenes (NAME.json + NAME.png) here; make some with "
-                            f"`saypick data generate --out DIR --split {folder.name}`")
+    records = scene_records(folder)
     images, boxes, sizes, names, heights = [], [], [], [], []
     for path in records:
         record = json.loads(path.read_text(encoding="utf-8"))
@@ -147,7 +128,7 @@ def load_scenes(folder: str | Path, image_size: int, min_pixels: int = 30,
         images.append(image_tensor(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), image_size))
         if depth:
             depth_path = folder / record.get("depth", f"{path.stem}.depth.npz")
-            heights.append(depth_tensor(_load_depth(depth_path, path.name), image_size))
+            heights.append(depth_tensor(read_depth(depth_path, path.name), image_size))
         boxes.append(torch.tensor(rows, dtype=torch.float32).reshape(-1, 4))
         sizes.append((width, height))
         names.append(path.stem)

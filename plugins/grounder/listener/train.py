@@ -34,7 +34,7 @@ from orchestrator.checkpoints import (
     save_resume_state,
     training_device,
 )
-from orchestrator.errors import SaypickError
+from orchestrator.errors import TrainingError
 from orchestrator.imaging import height_map
 from orchestrator.progress import ProgressBar
 from orchestrator.types import BOX_CODES
@@ -47,15 +47,12 @@ from plugins.grounder.listener.model import (
     collate,
 )
 from plugins.grounder.listener.text import Vocabulary
+from training.generate import read_depth, scene_records
 
 MARGIN = 0.1  # the paper's training margin; the ambiguity margins are measured against it
 DESTINATION_SENTENCES = 8  # per picture and step, for the destination classifier
 HARDEST_WEIGHT = 0.5  # of the hardest wrong pair's hinge, reached after HARDEST_RAMP epochs
 HARDEST_RAMP = 3  # the hardest-pair term from the first step collapses every score to one
-
-
-class TrainingError(SaypickError):
-    """Training data or options break a rule."""
 
 
 @dataclass
@@ -101,12 +98,7 @@ def load_split(folder: str | Path, min_pixels: int = 30, limit: int | None = Non
                progress: bool = True) -> list[Scene]:
     """Every generated scene of a split folder (NAME.json + .png + .depth.npz + .yaml)."""
     folder = Path(folder)
-    records = sorted(p for p in folder.glob("*.json") if not p.name.startswith("manifest-"))
-    if limit is not None:
-        records = records[:limit]
-    if not records:
-        raise TrainingError(f"{folder}: no scenes (NAME.json + NAME.png) here; make some with "
-                            f"`saypick data generate --split {folder.name}`")
+    records = scene_records(folder)[:limit]
     bar = ProgressBar(len(records), f"loading {folder.name}", unit="scene", enabled=progress)
     scenes = []
     for count, path in enumerate(records, start=1):
@@ -123,11 +115,7 @@ def _load_scene(folder: Path, path: Path, min_pixels: int) -> Scene:
     if bgr is None:
         raise TrainingError(f"{image}: missing or unreadable image for {path.name}")
     depth_file = folder / record.get("depth", f"{path.stem}.depth.npz")
-    try:
-        depth = np.load(depth_file)["depth"]
-    except (OSError, KeyError, ValueError) as exc:
-        raise TrainingError(f"{depth_file}: missing or unreadable depth for {path.name} "
-                            f"({exc})") from exc
+    depth = read_depth(depth_file, path.name)
     scenario = folder / f"{path.stem}.yaml"
     try:
         answers = [list(i.get("answers") or []) for i in
