@@ -171,6 +171,9 @@ def build_parser() -> argparse.ArgumentParser:
     gr.add_argument("--scenes-per-batch", type=int, default=8)
     gr.add_argument("--sentences-per-scene", type=int, default=24)
     gr.add_argument("--max-scenes", type=int, help="train on only the first N scenes")
+    gr.add_argument("--init", metavar="CHECKPOINT",
+                    help="start from this listener's weights (a new run on new data; "
+                    "its vocabulary grows to the data's)")
     gr.set_defaults(func=cmd_train_grounder)
     return parser
 
@@ -485,7 +488,7 @@ def cmd_train_grounder(args: argparse.Namespace) -> int:
     result = train(GrounderTrainOptions(
         data=args.data, out=args.out, epochs=args.epochs,
         scenes_per_batch=args.scenes_per_batch, sentences_per_scene=args.sentences_per_scene,
-        max_scenes=args.max_scenes, seed=args.seed, resume=args.resume,
+        max_scenes=args.max_scenes, seed=args.seed, resume=args.resume, init=args.init,
         max_minutes=args.max_minutes, progress=not args.quiet))
     print(f"saypick: {args.out}: {result['epoch']} epochs trained")
     return EXIT_OK

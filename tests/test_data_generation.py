@@ -15,7 +15,7 @@ from plugins.robot.pybullet import PyBulletRobot
 from plugins.robot.pybullet.workcell import BinLayout
 from training.generate import generate, image_boxes
 from training.instructions import ORDINALS
-from training.scenes import is_zeroshot_shape, sample_scene
+from training.scenes import is_zeroshot, sample_scene
 
 SIZE = 256  # small images keep the tests quick; the layout of the files is the same
 TRAIN_SCENES = 3
@@ -83,13 +83,14 @@ def test_rebuilding_a_file_gives_the_recorded_scene_and_boxes(data: Path):
 def test_zeroshot_kinds_appear_only_in_the_zeroshot_split(data: Path):
     for split in ("train", "val"):
         for index in range(150):
-            scene = sample_scene(split, 3, index).scenario
-            assert not [o.shape for o in scene.objects if is_zeroshot_shape(o.shape)]
-    for path, _ in _scenes(data, "train"):
-        assert not any(is_zeroshot_shape(o.shape) for o in load_scenario(path).objects)
-    for path, _ in _scenes(data, "zeroshot"):
-        unseen = [o for o in load_scenario(path).objects if is_zeroshot_shape(o.shape)]
-        assert len(unseen) >= 4
+            sampled = sample_scene(split, 3, index)
+            assert not [o.id for o in sampled.scenario.objects
+                        if is_zeroshot(sampled.kinds[o.id], o.shape)]
+    for _, record in _scenes(data, "train"):
+        assert not any(o["zeroshot"] for o in record["objects"])
+    for _, record in _scenes(data, "zeroshot"):
+        unseen = [o for o in record["objects"] if is_zeroshot(o["kind"], o["shape"])]
+        assert len(unseen) >= 4 and all(o["zeroshot"] for o in unseen)
 
 
 def test_the_same_seed_writes_the_same_bytes_scene_by_scene(data: Path, tmp_path: Path):

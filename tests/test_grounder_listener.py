@@ -17,8 +17,10 @@ from plugins.grounder.listener import ListenerGrounder
 from plugins.grounder.listener.model import Listener, ListenerConfig
 from plugins.grounder.listener.text import Vocabulary, tokenize, word_ngrams
 from plugins.grounder.listener.train import (
+    AttributeHeads,
     GrounderTrainOptions,
     TrainingError,
+    _transfer,
     batch_loss,
     load_split,
     make_batch,
@@ -65,17 +67,37 @@ def test_loss_falls_when_fitting_a_few_scenes(generated_scenes: Path) -> None:
     scenes = load_split(generated_scenes / "train", progress=False)
     vocab = Vocabulary.build([s.text for sc in scenes for s in sc.sentences])
     model = Listener(ListenerConfig(vocab_size=len(vocab)))
-    optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    heads = AttributeHeads(model.config.joint_dim)
+    optimizer = torch.optim.AdamW([*model.parameters(), *heads.parameters()], lr=3e-3)
     rng = np.random.default_rng(0)
     batch = make_batch(scenes[:3], vocab, 16, rng, jitter=False)
-    losses = []
+    # every picture's objects carry their kind, for the auxiliary loss
+    assert (batch.kinds[batch.scenes.mask] >= 0).all()
+    losses, kinds = [], []
     for _ in range(25):
-        loss, _ = batch_loss(model, batch, hardest=0.0)
+        loss, parts = batch_loss(model, batch, hardest=0.0, attributes=heads)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
         losses.append(float(loss.detach()))
+        kinds.append(parts["kind"])
     assert losses[-1] < 0.8 * losses[0]
+    assert kinds[-1] < 0.5 * kinds[0]
+
+
+def test_starting_from_a_trained_listener_keeps_what_it_knew(generated_scenes: Path) -> None:
+    start = torch.load(SHIPPED, weights_only=False)
+    vocab = Vocabulary.build(["grab the duck", "grab the zorblat", "the zorblat, the duck"])
+    model = Listener(ListenerConfig(**{**start["config"], "vocab_size": len(vocab)}))
+    _transfer(model, start, vocab)
+    own, old = model.state_dict(), start["model"]
+    duck, new_duck = start["vocab"].index("duck"), vocab.index["duck"]
+    assert torch.equal(own["text.words.weight"][new_duck], old["text.words.weight"][duck])
+    assert torch.equal(own["cnn.layers.0.0.weight"], old["cnn.layers.0.0.weight"])
+    assert "zorblat" in vocab.index  # a new word gets a row of its own
+    with pytest.raises(TrainingError, match="--init .*nothing.pt"):
+        train(GrounderTrainOptions(data=str(generated_scenes), init="nothing.pt",
+                                   progress=False))
 
 
 def test_training_writes_a_checkpoint_that_resumes(generated_scenes: Path,

@@ -37,9 +37,9 @@ from orchestrator.types import Scenario
 from training.instructions import Scene, generate_instructions, observe_scene
 from training.scenes import (
     SPLITS,
-    ZEROSHOT_MESHES,
+    ZEROSHOT_KINDS,
     ZEROSHOT_UNKNOWN,
-    is_zeroshot_shape,
+    is_zeroshot,
     sample_scene,
     scene_rng,
 )
@@ -164,7 +164,7 @@ class SceneWriter:
                 "box": t.box, "placed_in": t.spec.box, "material": t.spec.material,
                 "position": [round(v, 4) for v in t.pos],
                 "aabb": [[round(v, 4) for v in t.lo], [round(v, 4) for v in t.hi]],
-                "zeroshot": is_zeroshot_shape(t.spec.shape), "targetable": t.id in targets,
+                "zeroshot": is_zeroshot(t.kind.name, t.spec.shape), "targetable": t.id in targets,
                 **boxes[t.id],
             })
         record = {
@@ -261,7 +261,7 @@ def generate(out_dir: str | Path, split: str, scenes: int, seed: int = 0,
         "split": split, "seed": seed, "start": start, "scenes": [r.name for r in results],
         "objects": sum(r.objects for r in results), "instructions": n_instr,
         "ambiguous": n_amb, "image_size": image_size,
-        "zeroshot_kinds": {"meshes": list(ZEROSHOT_MESHES),
+        "zeroshot_kinds": {"kinds": list(ZEROSHOT_KINDS),
                            "unknown": f"{ZEROSHOT_UNKNOWN[0]}-{ZEROSHOT_UNKNOWN[-1]}"},
     }
     folder = Path(out_dir) / split

@@ -10,7 +10,9 @@ Each object's *kind* (can, sponge, duck, unknown ...) is what instructions name 
 kept beside the scenario (`SampledScene.kinds`) and is the prefix of the object's id.
 
 The zero-shot split holds kinds that never appear in train or val scenes
-(`ZEROSHOT_MESHES`, `ZEROSHOT_UNKNOWN`), like the paper's unseen objects.
+(`ZEROSHOT_KINDS`, `ZEROSHOT_UNKNOWN`), like the paper's unseen objects. Every mesh the
+scenario format names is trained on: people name teddies and dominoes, so the shipped
+models must know them; the held-out kinds are everyday things built from primitives.
 """
 
 from __future__ import annotations
@@ -24,8 +26,8 @@ from orchestrator.scenario import MESHES, PALETTE
 from orchestrator.types import BOX_CODES, ObjectSpec, Scenario
 
 SPLITS = ("train", "val", "zeroshot")
-# Kinds kept out of train and val entirely.
-ZEROSHOT_MESHES = ("teddy", "domino")
+# Kinds kept out of train and val entirely (names in KINDS).
+ZEROSHOT_KINDS = ("tape", "remote")
 ZEROSHOT_UNKNOWN = tuple(f"{n:03d}" for n in range(900, 1000))
 # random_urdfs whose meshes are a few millimetres across: nothing a person would name.
 DEGENERATE_UNKNOWN = frozenset({"168", "295", "297", "602", "824"})
@@ -162,6 +164,7 @@ KINDS: tuple[Kind, ...] = (
 )
 KIND_BY_NAME = {k.name: k for k in KINDS}
 assert {k.shape[5:] for k in KINDS if k.shape.startswith("mesh:")} == set(MESHES)
+assert set(ZEROSHOT_KINDS) <= set(KIND_BY_NAME)
 
 
 @dataclass(frozen=True)
@@ -183,9 +186,10 @@ def scene_rng(split: str, seed: int, index: int) -> Rng:
     return np.random.default_rng(np.random.SeedSequence([seed, split_code(split), index]))
 
 
-def is_zeroshot_shape(shape: str) -> bool:
-    if shape.startswith("mesh:"):
-        return shape[5:] in ZEROSHOT_MESHES
+def is_zeroshot(kind: str, shape: str) -> bool:
+    """Whether an object of this kind and shape is kept out of train and val."""
+    if kind in ZEROSHOT_KINDS:
+        return True
     return shape.startswith("unknown:") and shape[8:] in ZEROSHOT_UNKNOWN
 
 
@@ -194,7 +198,7 @@ def sample_scene(split: str, seed: int, index: int) -> SampledScene:
     rng = scene_rng(split, seed, index)
     zeroshot = split == "zeroshot"
     n = int(np.clip(round(rng.normal(MEAN_OBJECTS, 5.0)), MIN_OBJECTS, MAX_OBJECTS))
-    usable = [k for k in KINDS if zeroshot or not is_zeroshot_shape(k.shape)]
+    usable = [k for k in KINDS if zeroshot or k.name not in ZEROSHOT_KINDS]
     weights = np.array([k.weight for k in usable])
     weights /= weights.sum()
 
@@ -202,7 +206,7 @@ def sample_scene(split: str, seed: int, index: int) -> SampledScene:
     plan: list[tuple[Kind, str | None]] = []
     if zeroshot:
         # the unseen kinds make up a third of every zero-shot scene, at least four objects
-        unseen = [k for k in usable if k.shape[5:] in ZEROSHOT_MESHES or k.shape == "unknown"]
+        unseen = [k for k in usable if k.name in ZEROSHOT_KINDS or k.shape == "unknown"]
         plan += [(unseen[int(rng.integers(len(unseen)))], None) for _ in range(max(4, n // 3))]
     for _ in range(int(rng.integers(2, 5))):
         kind = usable[int(rng.choice(len(usable), p=weights))]

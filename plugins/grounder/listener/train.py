@@ -11,6 +11,12 @@ those are left out of (a), which is what teaches the scores of look-alikes to st
 within the margin. (c) The same hinge on the summed scores of an ambiguous sentence and
 one of its clarifying answers, against every other object: how clarification is used.
 The destination classifier is trained with cross-entropy.
+
+Auxiliary (training only): each candidate's vector also predicts the object's kind and
+colours, which the generator knows. The hinge alone teaches "the toy duck" slowly, from
+which of twenty crops it beat; naming the kind of every object in every picture gives the
+crop CNN a direct signal, so the vectors the cosine compares carry what the nouns and
+colour words need.
 """
 
 from __future__ import annotations
@@ -26,10 +32,12 @@ import cv2
 import numpy as np
 import torch
 import yaml
+from torch import nn
 from torch.nn import functional as F
 
 from orchestrator.checkpoints import (
     load_resume_state,
+    read_checkpoint,
     save_checkpoint,
     save_resume_state,
     training_device,
@@ -37,6 +45,7 @@ from orchestrator.checkpoints import (
 from orchestrator.errors import TrainingError
 from orchestrator.imaging import height_map
 from orchestrator.progress import ProgressBar
+from orchestrator.scenario import PALETTE
 from orchestrator.types import BOX_CODES
 from plugins.grounder.listener.features import scene_features
 from plugins.grounder.listener.model import (
@@ -48,11 +57,15 @@ from plugins.grounder.listener.model import (
 )
 from plugins.grounder.listener.text import Vocabulary
 from training.generate import read_depth, scene_records
+from training.scenes import KINDS
 
 MARGIN = 0.1  # the paper's training margin; the ambiguity margins are measured against it
 DESTINATION_SENTENCES = 8  # per picture and step, for the destination classifier
 HARDEST_WEIGHT = 0.5  # of the hardest wrong pair's hinge, reached after HARDEST_RAMP epochs
 HARDEST_RAMP = 3  # the hardest-pair term from the first step collapses every score to one
+ATTRIBUTE_WEIGHT = 0.3  # of the kind and colour losses beside the hinges
+KIND_NAMES = tuple(k.name for k in KINDS)
+COLOR_NAMES = tuple(PALETTE)
 
 
 @dataclass
@@ -66,6 +79,7 @@ class GrounderTrainOptions:
     resume: bool = False
     max_minutes: float | None = None
     max_scenes: int | None = None  # use only the first N training scenes (quick runs, tests)
+    init: str | None = None  # start from this listener's weights (a new run, new vocabulary)
     lr: float = 2e-3
     weight_decay: float = 1e-4
     min_pixels: int = 30
@@ -91,6 +105,8 @@ class Scene:
     rgb: np.ndarray  # (H, W, 3) uint8
     heights: np.ndarray  # (H, W) float16
     boxes: np.ndarray  # (N, 4) [x, y, w, h] px
+    kinds: np.ndarray  # (N,) index into KIND_NAMES
+    colors: np.ndarray  # (N, len(COLOR_NAMES)) 0/1; all -1 where the object keeps its look
     sentences: list[Sentence] = field(default_factory=list)
 
 
@@ -126,13 +142,22 @@ def _load_scene(folder: Path, path: Path, min_pixels: int) -> Scene:
     height, width = bgr.shape[:2]
     least = min_pixels * width * height / (512 * 512)
     index: dict[str, int] = {}
-    boxes = []
+    boxes, kinds, colors = [], [], []
     for obj in record["objects"]:
         if obj.get("bbox") is not None and obj.get("visible_px", 0) >= least:
             index[obj["id"]] = len(boxes)
             boxes.append(obj["bbox"])
+            if obj.get("kind") not in KIND_NAMES:
+                raise TrainingError(f"{path.name}: object '{obj['id']}' has kind "
+                                    f"{obj.get('kind')!r}, not one of training.scenes.KINDS")
+            kinds.append(KIND_NAMES.index(obj["kind"]))
+            named = obj.get("colors")
+            colors.append([float(c in named) for c in COLOR_NAMES] if named
+                          else [-1.0] * len(COLOR_NAMES))
     scene = Scene(path.stem, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB),
-                  height_map(depth).astype(np.float16), np.asarray(boxes, np.float32))
+                  height_map(depth).astype(np.float16), np.asarray(boxes, np.float32),
+                  np.asarray(kinds, np.int64), np.asarray(colors, np.float32).reshape(
+                      len(boxes), len(COLOR_NAMES)))
     instructions = record["instructions"]
     if len(answers) != len(instructions):
         raise TrainingError(f"{scenario}: {len(answers)} instructions, but {path.name} has "
@@ -196,6 +221,8 @@ class Batch:
     destination: torch.Tensor  # (B, K) long
     fits: torch.Tensor  # (B, K, N) bool: the sentence fits this object (target included)
     quadrant: torch.Tensor  # (B, K) long: the target's box
+    kinds: torch.Tensor  # (B, N) long, -100 on padding
+    colors: torch.Tensor  # (B, N, C) 0/1, -1 where unknown or padding
 
 
 def make_batch(scenes: list[Scene], vocab: Vocabulary, per_scene: int,
@@ -231,12 +258,35 @@ def make_batch(scenes: list[Scene], vocab: Vocabulary, per_scene: int,
             target[i, j], destination[i, j] = s.target, s.destination
             fits[i, j, s.candidates] = True
             quadrant[i, j] = f.quadrant[s.target]
+    kinds = torch.full((b, n), -100, dtype=torch.long)
+    colors = torch.full((b, n, len(COLOR_NAMES)), -1.0)
+    for i, scene in enumerate(scenes):
+        kinds[i, :len(scene.kinds)] = torch.from_numpy(scene.kinds)
+        colors[i, :len(scene.kinds)] = torch.from_numpy(scene.colors)
     return Batch(batch, ids, grams, answer_ids, answer_grams, answer_of, answer_valid, valid,
-                 target, destination, fits, quadrant)
+                 target, destination, fits, quadrant, kinds, colors)
 
 
-def batch_loss(model: Listener, batch: Batch,
-               hardest: float = HARDEST_WEIGHT) -> tuple[torch.Tensor, dict[str, float]]:
+class AttributeHeads(nn.Module):
+    """Training only: an object's kind and colours, read linearly from its vector."""
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.kind = nn.Linear(dim, len(KIND_NAMES))
+        self.color = nn.Linear(dim, len(COLOR_NAMES))
+
+    def loss(self, vectors: torch.Tensor, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+        kind = F.cross_entropy(self.kind(vectors).flatten(0, 1), batch.kinds.flatten(),
+                               ignore_index=-100)
+        known = batch.colors >= 0
+        color = F.binary_cross_entropy_with_logits(self.color(vectors), batch.colors.clamp(min=0),
+                                                   reduction="none")
+        return kind, (color * known).sum() / known.sum().clamp(min=1)
+
+
+def batch_loss(model: Listener, batch: Batch, hardest: float = HARDEST_WEIGHT,
+               attributes: AttributeHeads | None = None,
+               ) -> tuple[torch.Tensor, dict[str, float]]:
     encoded = model.objects(batch.scenes)
     scores = model.scores(batch.scenes, batch.ids, batch.grams, encoded)  # (B, K, N)
     mask = batch.scenes.mask
@@ -275,6 +325,9 @@ def batch_loss(model: Listener, batch: Batch,
     total = loss_object + loss_sentence + loss_clarified + 0.5 * loss_destination
     parts = {"object": loss_object, "sentence": loss_sentence,
              "clarified": loss_clarified, "destination": loss_destination}
+    if attributes is not None:
+        parts["kind"], parts["color"] = attributes.loss(encoded[0], batch)
+        total = total + ATTRIBUTE_WEIGHT * (parts["kind"] + parts["color"])
     return total, {k: float(v.detach()) for k, v in parts.items()}
 
 
@@ -348,6 +401,27 @@ def evaluate(model: Listener, vocab: Vocabulary, scenes: list[Scene],
     return {k: figures[k] for k in keep}
 
 
+def _transfer(model: Listener, start: dict[str, Any], vocab: Vocabulary) -> None:
+    """Load another listener's weights; word embeddings move to the new vocabulary
+    (words it did not know keep their fresh vectors, and their trigrams are known)."""
+    old = start["model"]
+    old_index = {w: i for i, w in enumerate(start["vocab"])}
+    shared = [(i, old_index[w]) for i, w in enumerate(vocab.words) if w in old_index]
+    new_ids = torch.tensor([i for i, _ in shared])
+    old_ids = torch.tensor([j for _, j in shared])
+    own = model.state_dict()
+    for name, value in old.items():
+        if name.endswith("words.weight"):
+            own[name][new_ids] = value[old_ids]
+        elif name in own and own[name].shape == value.shape:
+            own[name] = value
+        else:
+            raise TrainingError(f"{name}: the --init listener's layout differs from this "
+                                f"version's ({tuple(value.shape)} vs "
+                                f"{tuple(own[name].shape) if name in own else 'absent'})")
+    model.load_state_dict(own)
+
+
 def scene_quadrants(scene: Scene) -> torch.Tensor:
     height, width = scene.rgb.shape[:2]
     cx = (scene.boxes[:, 0] + scene.boxes[:, 2] / 2) >= width / 2
@@ -378,6 +452,7 @@ def train(options: GrounderTrainOptions, log: Any = None) -> dict[str, Any]:
     val = load_split(val_dir, options.min_pixels, 60, options.progress) \
         if val_dir.is_dir() else []
     state: dict[str, Any] | None = None
+    start: dict[str, Any] | None = None
     if options.resume and out.is_file():
         state = torch.load(out, map_location="cpu", weights_only=False)
         vocab = Vocabulary(state["vocab"])
@@ -385,19 +460,33 @@ def train(options: GrounderTrainOptions, log: Any = None) -> dict[str, Any]:
     else:
         texts = [t for sc in scenes for s in sc.sentences for t in [s.text, *s.answers]]
         vocab = Vocabulary.build(texts)
-        config = ListenerConfig(vocab_size=len(vocab))
+        if options.init:
+            try:
+                start = read_checkpoint(options.init, "listener", CHECKPOINT_FORMAT)
+            except (OSError, ValueError) as exc:
+                raise TrainingError(f"--init {options.init}: {exc}") from exc
+            config = ListenerConfig(**{**start["config"], "vocab_size": len(vocab)})
+        else:
+            config = ListenerConfig(vocab_size=len(vocab))
     torch.manual_seed(options.seed)
     model = Listener(config).to(device)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=options.lr,
+    heads = AttributeHeads(config.joint_dim).to(device)
+    if start is not None:
+        _transfer(model, start, vocab)
+    optimizer = torch.optim.AdamW([*model.parameters(), *heads.parameters()], lr=options.lr,
                                   weight_decay=options.weight_decay)
     history: list[dict[str, Any]] = []
     start_epoch = 0
     if state is not None:
         model.load_state_dict(state["model"])
+        if state.get("attributes"):
+            heads.load_state_dict(state["attributes"])
         saved = state.get("optimizer") or load_resume_state(out, int(state["epoch"]))
         if saved:
             optimizer.load_state_dict(saved)
         history, start_epoch = list(state.get("history", [])), int(state["epoch"])
+    # a run from trained weights has no collapse to fear: the hardest pair counts at once
+    started_from = state["options"].get("init") if state is not None else options.init
     steps_per_epoch = math.ceil(len(scenes) / options.scenes_per_batch)
     total_steps = steps_per_epoch * options.epochs
     started = time.perf_counter()
@@ -423,8 +512,9 @@ def train(options: GrounderTrainOptions, log: Any = None) -> dict[str, Any]:
             picked = [scenes[i] for i in order[step * options.scenes_per_batch:
                                                 (step + 1) * options.scenes_per_batch]]
             batch = make_batch(picked, vocab, options.sentences_per_scene, rng, jitter=True)
-            ramp = min(1.0, global_step / (HARDEST_RAMP * steps_per_epoch))
-            loss, parts = batch_loss(model, batch, HARDEST_WEIGHT * ramp)
+            ramp = 1.0 if started_from else \
+                min(1.0, global_step / (HARDEST_RAMP * steps_per_epoch))
+            loss, parts = batch_loss(model, batch, HARDEST_WEIGHT * ramp, heads)
             optimizer.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
@@ -446,7 +536,9 @@ def train(options: GrounderTrainOptions, log: Any = None) -> dict[str, Any]:
         state = {"kind": "listener", "format": CHECKPOINT_FORMAT, "config": config.to_dict(),
                  "vocab": vocab.words, "model": model.state_dict(), "epoch": epoch + 1,
                  "epochs": options.epochs, "history": history, "options": asdict(options),
-                 "optimizer": None}
+                 "attributes": heads.state_dict(), "optimizer": None}
+        if start is not None:  # where the weights came from, for the record
+            state["init_history"] = start.get("history", [])
         save_checkpoint(out, state)
         # the optimizer's moments would triple the file: they go beside it
         save_resume_state(out, epoch + 1, None if last else optimizer.state_dict())
