@@ -103,15 +103,21 @@ def test_starting_from_a_trained_listener_keeps_what_it_knew(generated_scenes: P
 def test_training_writes_a_checkpoint_that_resumes(generated_scenes: Path,
                                                    tmp_path: Path) -> None:
     out = tmp_path / "grounder.pt"
+    # a new run from the shipped weights, on other data, then resumed without --init
     options = GrounderTrainOptions(data=str(generated_scenes), out=str(out), epochs=1,
-                                   scenes_per_batch=3, sentences_per_scene=8, progress=False)
+                                   scenes_per_batch=3, sentences_per_scene=8,
+                                   init=str(SHIPPED), progress=False)
     train(options, log=open("/dev/null", "w"))  # noqa: SIM115
     first = torch.load(out, weights_only=False)
     assert first["epoch"] == 1 and first["kind"] == "listener"
-    assert {"val_top1", "val_destination", "loss"} <= set(first["history"][0])
-    options.epochs, options.resume = 2, True
+    assert {"val_top1", "val_destination", "loss", "kind", "color"} <= set(first["history"][0])
+    assert first["init_history"] == torch.load(SHIPPED, weights_only=False)["history"]
+    options = GrounderTrainOptions(data=str(generated_scenes), out=str(out), epochs=2,
+                                   scenes_per_batch=3, sentences_per_scene=8, resume=True,
+                                   progress=False)
     state = train(options, log=open("/dev/null", "w"))  # noqa: SIM115
     assert state["epoch"] == 2 and len(state["history"]) == 2
+    assert state["options"]["init"] == str(SHIPPED) and state["init_history"]
     assert state["optimizer"] is None  # kept beside the checkpoint, never in it: small files
     assert not resume_path(out).exists()  # ... and gone after the last planned epoch
     grounder = ListenerGrounder({"checkpoint": str(out)})

@@ -485,8 +485,10 @@ def train(options: GrounderTrainOptions, log: Any = None) -> dict[str, Any]:
         if saved:
             optimizer.load_state_dict(saved)
         history, start_epoch = list(state.get("history", [])), int(state["epoch"])
-    # a run from trained weights has no collapse to fear: the hardest pair counts at once
-    started_from = state["options"].get("init") if state is not None else options.init
+    origin: list[dict[str, Any]] | None = start.get("history", []) if start else None
+    if state is not None and state["options"].get("init"):
+        # a resumed run keeps where it started from, whatever the resuming command says
+        options.init, origin = state["options"]["init"], state.get("init_history", [])
     steps_per_epoch = math.ceil(len(scenes) / options.scenes_per_batch)
     total_steps = steps_per_epoch * options.epochs
     started = time.perf_counter()
@@ -512,7 +514,8 @@ def train(options: GrounderTrainOptions, log: Any = None) -> dict[str, Any]:
             picked = [scenes[i] for i in order[step * options.scenes_per_batch:
                                                 (step + 1) * options.scenes_per_batch]]
             batch = make_batch(picked, vocab, options.sentences_per_scene, rng, jitter=True)
-            ramp = 1.0 if started_from else \
+            # from trained weights there is no collapse to fear: the hardest pair at once
+            ramp = 1.0 if options.init else \
                 min(1.0, global_step / (HARDEST_RAMP * steps_per_epoch))
             loss, parts = batch_loss(model, batch, HARDEST_WEIGHT * ramp, heads)
             optimizer.zero_grad()
@@ -537,8 +540,8 @@ def train(options: GrounderTrainOptions, log: Any = None) -> dict[str, Any]:
                  "vocab": vocab.words, "model": model.state_dict(), "epoch": epoch + 1,
                  "epochs": options.epochs, "history": history, "options": asdict(options),
                  "attributes": heads.state_dict(), "optimizer": None}
-        if start is not None:  # where the weights came from, for the record
-            state["init_history"] = start.get("history", [])
+        if origin is not None:  # the history of the weights it started from
+            state["init_history"] = origin
         save_checkpoint(out, state)
         # the optimizer's moments would triple the file: they go beside it
         save_resume_state(out, epoch + 1, None if last else optimizer.state_dict())
