@@ -20,11 +20,11 @@ from plugins.grounder.listener.train import (
     AttributeHeads,
     GrounderTrainOptions,
     TrainingError,
-    _transfer,
     batch_loss,
     load_split,
     make_batch,
     train,
+    transfer_weights,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -89,7 +89,7 @@ def test_starting_from_a_trained_listener_keeps_what_it_knew(generated_scenes: P
     start = torch.load(SHIPPED, weights_only=False)
     vocab = Vocabulary.build(["grab the duck", "grab the zorblat", "the zorblat, the duck"])
     model = Listener(ListenerConfig(**{**start["config"], "vocab_size": len(vocab)}))
-    _transfer(model, start, vocab)
+    transfer_weights(model, start, vocab)
     own, old = model.state_dict(), start["model"]
     duck, new_duck = start["vocab"].index("duck"), vocab.index["duck"]
     assert torch.equal(own["text.words.weight"][new_duck], old["text.words.weight"][duck])

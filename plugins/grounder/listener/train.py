@@ -401,7 +401,7 @@ def evaluate(model: Listener, vocab: Vocabulary, scenes: list[Scene],
     return {k: figures[k] for k in keep}
 
 
-def _transfer(model: Listener, start: dict[str, Any], vocab: Vocabulary) -> None:
+def transfer_weights(model: Listener, start: dict[str, Any], vocab: Vocabulary) -> None:
     """Load another listener's weights; word embeddings move to the new vocabulary
     (words it did not know keep their fresh vectors, and their trigrams are known)."""
     old = start["model"]
@@ -472,7 +472,7 @@ def train(options: GrounderTrainOptions, log: Any = None) -> dict[str, Any]:
     model = Listener(config).to(device)
     heads = AttributeHeads(config.joint_dim).to(device)
     if start is not None:
-        _transfer(model, start, vocab)
+        transfer_weights(model, start, vocab)
     optimizer = torch.optim.AdamW([*model.parameters(), *heads.parameters()], lr=options.lr,
                                   weight_decay=options.weight_decay)
     history: list[dict[str, Any]] = []
