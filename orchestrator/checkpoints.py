@@ -8,6 +8,8 @@ from typing import Any
 
 import torch
 
+from orchestrator.errors import TrainingError
+
 
 def training_device() -> torch.device:
     """CUDA when present; else the CPU with every core this process may use, unless
@@ -38,6 +40,16 @@ def read_checkpoint(path: str | Path, kind: str, version: int) -> dict[str, Any]
         raise ValueError(f"{path}: checkpoint format {data.get('format')!r}, this version "
                          f"reads format {version}")
     return data
+
+
+def read_training_checkpoint(path: str | Path, kind: str, version: int,
+                             flag: str) -> dict[str, Any]:
+    """`read_checkpoint` for a trainer's `--resume` / `--init`: a missing, unreadable or
+    foreign file is a TrainingError that names the option and the file."""
+    try:
+        return read_checkpoint(path, kind, version)
+    except (OSError, ValueError, RuntimeError) as exc:  # torch.load: RuntimeError on junk
+        raise TrainingError(f"{flag} {path}: {exc}") from exc
 
 
 def resume_path(out: Path) -> Path:

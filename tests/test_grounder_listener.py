@@ -85,7 +85,8 @@ def test_loss_falls_when_fitting_a_few_scenes(generated_scenes: Path) -> None:
     assert kinds[-1] < 0.5 * kinds[0]
 
 
-def test_starting_from_a_trained_listener_keeps_what_it_knew(generated_scenes: Path) -> None:
+def test_starting_from_a_trained_listener_keeps_what_it_knew(generated_scenes: Path,
+                                                              tmp_path: Path) -> None:
     start = torch.load(SHIPPED, weights_only=False)
     vocab = Vocabulary.build(["grab the duck", "grab the zorblat", "the zorblat, the duck"])
     model = Listener(ListenerConfig(**{**start["config"], "vocab_size": len(vocab)}))
@@ -97,6 +98,11 @@ def test_starting_from_a_trained_listener_keeps_what_it_knew(generated_scenes: P
     assert "zorblat" in vocab.index  # a new word gets a row of its own
     with pytest.raises(TrainingError, match="--init .*nothing.pt"):
         train(GrounderTrainOptions(data=str(generated_scenes), init="nothing.pt",
+                                   progress=False))
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"kind": "ssd-objectness"}, foreign)
+    with pytest.raises(TrainingError, match="--resume .*not a checkpoint of the listener"):
+        train(GrounderTrainOptions(data=str(generated_scenes), out=str(foreign), resume=True,
                                    progress=False))
 
 

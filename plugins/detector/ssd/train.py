@@ -31,6 +31,7 @@ from torch.nn import functional as F
 
 from orchestrator.checkpoints import (
     load_resume_state,
+    read_training_checkpoint,
     save_checkpoint,
     save_resume_state,
     training_device,
@@ -312,7 +313,8 @@ def train(options: TrainOptions, log: Any = None) -> dict[str, Any]:
     if options.resume:
         if not out.is_file():
             raise TrainingError(f"--resume: no checkpoint at {out} to continue from")
-        checkpoint = torch.load(out, map_location="cpu", weights_only=False)
+        checkpoint = read_training_checkpoint(out, "ssd-objectness", CHECKPOINT_FORMAT,
+                                              "--resume")
         config = DetectorConfig.from_dict(checkpoint["config"])
         if config.image_size != options.image_size:
             say(f"resuming at the checkpoint's image size {config.image_size} "

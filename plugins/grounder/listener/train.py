@@ -37,7 +37,7 @@ from torch.nn import functional as F
 
 from orchestrator.checkpoints import (
     load_resume_state,
-    read_checkpoint,
+    read_training_checkpoint,
     save_checkpoint,
     save_resume_state,
     training_device,
@@ -454,17 +454,15 @@ def train(options: GrounderTrainOptions, log: Any = None) -> dict[str, Any]:
     state: dict[str, Any] | None = None
     start: dict[str, Any] | None = None
     if options.resume and out.is_file():
-        state = torch.load(out, map_location="cpu", weights_only=False)
+        state = read_training_checkpoint(out, "listener", CHECKPOINT_FORMAT, "--resume")
         vocab = Vocabulary(state["vocab"])
         config = ListenerConfig(**state["config"])
     else:
         texts = [t for sc in scenes for s in sc.sentences for t in [s.text, *s.answers]]
         vocab = Vocabulary.build(texts)
         if options.init:
-            try:
-                start = read_checkpoint(options.init, "listener", CHECKPOINT_FORMAT)
-            except (OSError, ValueError) as exc:
-                raise TrainingError(f"--init {options.init}: {exc}") from exc
+            start = read_training_checkpoint(options.init, "listener", CHECKPOINT_FORMAT,
+                                             "--init")
             config = ListenerConfig(**{**start["config"], "vocab_size": len(vocab)})
         else:
             config = ListenerConfig(vocab_size=len(vocab))
