@@ -50,13 +50,18 @@ def test_appearance_reads_the_raised_object_not_the_floor_around_it() -> None:
     red = (np.array(PALETTE["red"]) * 0.8 * 255).astype(np.uint8)  # red, in shadow
     rgb[20:40, 10:90], heights[20:40, 10:90] = red, 0.5  # a long red bar
     rgb[60:80, 40:60], heights[60:80, 40:60] = 30, 1.0  # a black block
-    features = scene_features(rgb, heights, np.array([[5, 15, 90, 30], [35, 55, 30, 30]]))
+    rgb[85:95, 5:15], heights[85:95, 5:15] = 128, 0.2  # a grey cube, well lit
+    rgb[85:95, 80:90], heights[85:95, 80:90] = 200, 0.2  # a white cube, a little shaded
+    features = scene_features(rgb, heights, np.array([[5, 15, 90, 30], [35, 55, 30, 30],
+                                                      [3, 83, 14, 14], [78, 83, 14, 14]]))
     geometry = features.geometry.numpy()
-    assert geometry.shape == (2, GEOMETRY_DIM)
+    assert geometry.shape == (4, GEOMETRY_DIM)
     votes = geometry[:, 14:25]  # palette votes, in PALETTE order
     names = list(PALETTE)
     assert names[votes[0].argmax()] == "red" and votes[0].max() > 0.9
     assert names[votes[1].argmax()] == "black"
+    # grey is white in shadow too: the colour needing the least shading wins
+    assert names[votes[2].argmax()] == "gray" and names[votes[3].argmax()] == "white"
     elongation = geometry[:, 26]
     assert elongation[0] < 0.4 < 0.8 < elongation[1]  # the bar is long, the block is not
 

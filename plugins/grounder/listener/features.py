@@ -60,45 +60,75 @@ _PALETTE_T = np.ascontiguousarray(_PALETTE.T)
 _PALETTE_NORM = (_PALETTE ** 2).sum(1)
 
 
+SHADING_PENALTY = 0.02  # small beside real colour differences; it breaks white/grey ties
+SAMPLE_GRID = 16  # per box, a 16 x 16 grid of pixels is read: every box costs the same
+
+
+def _grid(boxes: np.ndarray, lo: float, hi: float, width: int, height: int
+          ) -> tuple[np.ndarray, np.ndarray]:
+    """(N, G*G) pixel columns and rows of an even grid over the [lo, hi] share of each box."""
+    steps = (np.arange(SAMPLE_GRID, dtype=np.float32) + 0.5) / SAMPLE_GRID
+    x, y, w, h = (boxes[:, k:k + 1] for k in range(4))
+    cols = x + (lo + (hi - lo) * steps[None]) * w  # (N, G)
+    rows = y + (lo + (hi - lo) * steps[None]) * h
+    cols = np.clip(cols, 0, width - 1).astype(np.int64)
+    rows = np.clip(rows, 0, height - 1).astype(np.int64)
+    n = len(boxes)
+    return (np.broadcast_to(cols[:, None, :], (n, SAMPLE_GRID, SAMPLE_GRID)).reshape(n, -1),
+            np.broadcast_to(rows[:, :, None], (n, SAMPLE_GRID, SAMPLE_GRID)).reshape(n, -1))
+
+
+def _masked_quantile(values: np.ndarray, mask: np.ndarray, q: float) -> np.ndarray:
+    """Per row, the q-quantile (nearest lower rank) of the values where mask holds."""
+    ordered = np.sort(np.where(mask, values, np.inf), axis=1)
+    count = np.maximum(mask.sum(1), 1)
+    rank = (q * (count - 1)).astype(np.int64)
+    return ordered[np.arange(len(values)), rank]
+
+
 def _appearance(rgb: np.ndarray, heights: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     """Per box, from the pixels standing above the floor (the object, not the box bottom
     around it): the share voting for each palette colour under any shading, the raised
     share of the box, how elongated the raised part is, and how flat its top is.
 
     The CNN could learn all of this, but colour and shape words are most of what people
-    say, and these make them learnable in far fewer steps than raw pixels."""
+    say, and these make them learnable in far fewer steps than raw pixels. All boxes at
+    once, on a fixed grid of samples: per-box numpy calls cost more than the arithmetic."""
     out = np.zeros((len(boxes), APPEARANCE_DIM), np.float32)
-    rng = np.random.default_rng(0)  # a fixed pixel sample: the same box reads the same
-    for i, (x, y, w, h) in enumerate(boxes):
-        x0, y0 = max(0, int(x + 0.1 * w)), max(0, int(y + 0.1 * h))
-        x1, y1 = max(x0 + 1, int(x + 0.9 * w)), max(y0 + 1, int(y + 0.9 * h))
-        patch = heights[y0:y1, x0:x1]
-        if not patch.size:
-            continue
-        raised = patch > 0.03  # 4.5 mm above the floor
-        ys, xs = np.nonzero(raised)
-        if len(ys) < 4:
-            ys, xs = np.nonzero(np.ones_like(raised))
-        if len(ys) > 200:
-            pick = rng.choice(len(ys), 200, replace=False)
-            ys, xs = ys[pick], xs[pick]
-        pixels = rgb[y0 + ys, x0 + xs].astype(np.float32) / 255.0
-        # each pixel's best shading of each palette colour, then the closest colour
-        shade = np.clip(pixels @ _PALETTE_T / _PALETTE_NORM, 0.3, 1.3)
-        residual = ((pixels[:, None, :] - shade[..., None] * _PALETTE[None]) ** 2).sum(-1)
-        out[i, :11] = np.bincount(residual.argmin(1), minlength=11) / len(pixels)
-        out[i, 11] = raised.mean()
-        # elongation: minor over major axis of the raised pixels (closed-form 2x2 moments)
-        dx, dy = xs - xs.mean(), ys - ys.mean()
-        a, b, c = (dx * dx).mean(), (dx * dy).mean(), (dy * dy).mean()
-        root = np.sqrt(((a - c) / 2) ** 2 + b * b)
-        major, minor = (a + c) / 2 + root, max((a + c) / 2 - root, 0.0)
-        out[i, 12] = np.sqrt(minor / major) if major > 1e-6 else 1.0
-        tops = np.sort(patch[ys, xs])
-        top = max(float(tops[int(0.9 * (len(tops) - 1))]), 1e-3)
-        out[i, 13] = float(tops.std()) / top
-        out[i, 14] = float(tops.mean()) / top
-        out[i, 15] = float(tops[int(0.1 * (len(tops) - 1))]) / top
+    if not len(boxes):
+        return out
+    cols, rows = _grid(boxes, 0.1, 0.9, rgb.shape[1], rgb.shape[0])
+    tops = heights[rows, cols].astype(np.float32)  # (N, P)
+    raised = tops > 0.03  # 4.5 mm above the floor
+    use = np.where((raised.sum(1) >= 4)[:, None], raised, True)  # nothing raised: all
+    weight = use / use.sum(1, keepdims=True)
+    pixels = rgb[rows, cols].astype(np.float32) / 255.0  # (N, P, 3)
+    # each pixel's best shading of each palette colour, then the closest colour
+    # (|p - s c|^2 expanded, so no (N, P, 11, 3) array is made)
+    dot = pixels @ _PALETTE_T  # (N, P, 11)
+    shade = np.clip(dot / _PALETTE_NORM, 0.3, 1.3)
+    residual = shade * (shade * _PALETTE_NORM - 2.0 * dot)  # |p|^2 is the same for all
+    # grey is white in shadow: of colours that fit, the one needing the least shading
+    residual += SHADING_PENALTY * (shade - 1.0) ** 2
+    colours = len(_PALETTE)
+    closest = residual.argmin(-1) + colours * np.arange(len(boxes))[:, None]
+    out[:, :11] = np.bincount(closest.ravel(), weights=weight.ravel(),
+                              minlength=colours * len(boxes)).reshape(-1, colours)
+    out[:, 11] = raised.mean(1)
+    # elongation: minor over major axis of the raised pixels (closed-form 2x2 moments)
+    dx = cols - (cols * weight).sum(1, keepdims=True)
+    dy = rows - (rows * weight).sum(1, keepdims=True)
+    a, b, c = ((dx * dx * weight).sum(1), (dx * dy * weight).sum(1),
+               (dy * dy * weight).sum(1))
+    root = np.sqrt(((a - c) / 2) ** 2 + b * b)
+    major, minor = (a + c) / 2 + root, np.maximum((a + c) / 2 - root, 0.0)
+    out[:, 12] = np.where(major > 1e-6, np.sqrt(minor / np.maximum(major, 1e-6)), 1.0)
+    top = np.maximum(_masked_quantile(tops, use, 0.9), 1e-3)
+    mean = (tops * weight).sum(1)
+    spread = np.sqrt(np.maximum(((tops - mean[:, None]) ** 2 * weight).sum(1), 0.0))
+    out[:, 13] = spread / top
+    out[:, 14] = mean / top
+    out[:, 15] = _masked_quantile(tops, use, 0.1) / top
     return out
 
 
@@ -108,9 +138,10 @@ def _box_heights(heights: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     for i, (x, y, w, h) in enumerate(boxes):
         x0, y0 = int(x + 0.2 * w), int(y + 0.2 * h)
         x1, y1 = max(x0 + 1, int(x + 0.8 * w)), max(y0 + 1, int(y + 0.8 * h))
-        part = heights[y0:y1, x0:x1]
+        part = heights[y0:y1, x0:x1].ravel()
         if part.size:
-            out[i] = (np.percentile(part, 90), part.mean())
+            k = int(0.9 * (part.size - 1))  # the 90th percentile, without a full sort
+            out[i] = (np.partition(part, k)[k], part.mean())
     return out
 
 
