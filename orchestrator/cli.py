@@ -190,6 +190,8 @@ def _training_arguments(parser: argparse.ArgumentParser, out: str, epochs: int,
     parser.add_argument("--resume", action="store_true", help="continue the checkpoint at --out")
     parser.add_argument("--max-minutes", type=float,
                         help="stop before an epoch that would end later")
+    parser.add_argument("--lr", type=float, default=2e-3,
+                        help="peak learning rate (default: 0.002)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -476,7 +478,7 @@ def cmd_train_detector(args: argparse.Namespace) -> int:
                                 batch_size=args.batch_size, image_size=args.image_size,
                                 seed=args.seed, resume=args.resume,
                                 max_minutes=args.max_minutes, depth=args.depth,
-                                progress=not args.quiet))
+                                lr=args.lr, progress=not args.quiet))
     print(f"saypick: {args.out}: {result['epoch']} epochs trained")
     return EXIT_OK
 
@@ -489,7 +491,7 @@ def cmd_train_grounder(args: argparse.Namespace) -> int:
         data=args.data, out=args.out, epochs=args.epochs,
         scenes_per_batch=args.scenes_per_batch, sentences_per_scene=args.sentences_per_scene,
         max_scenes=args.max_scenes, seed=args.seed, resume=args.resume, init=args.init,
-        max_minutes=args.max_minutes, progress=not args.quiet))
+        max_minutes=args.max_minutes, lr=args.lr, progress=not args.quiet))
     print(f"saypick: {args.out}: {result['epoch']} epochs trained")
     return EXIT_OK
 

@@ -22,6 +22,7 @@ from plugins.grounder.listener.train import (
     TrainingError,
     batch_loss,
     load_split,
+    lookalike_loss,
     make_batch,
     train,
     transfer_weights,
@@ -86,8 +87,22 @@ def test_loss_falls_when_fitting_a_few_scenes(generated_scenes: Path) -> None:
         optimizer.step()
         losses.append(float(loss.detach()))
         kinds.append(parts["kind"])
+    assert "lookalike" in parts
     assert losses[-1] < 0.8 * losses[0]
     assert kinds[-1] < 0.5 * kinds[0]
+
+
+def test_an_ambiguous_sentence_is_penalised_only_when_a_look_alike_falls_far_behind() -> None:
+    # one picture, two sentences, three objects; sentence 0 fits objects 0 and 2 (target 0)
+    target = torch.tensor([[0, 1]])
+    fits = torch.tensor([[[True, False, True], [False, True, False]]])
+    close = torch.tensor([[[0.80, 0.10, 0.79], [0.0, 0.9, 0.0]]])
+    assert float(lookalike_loss(close, target, fits)) == 0.0  # within the gap: no loss
+    far = torch.tensor([[[0.80, 0.10, 0.30], [0.0, 0.9, 0.0]]])
+    assert float(lookalike_loss(far, target, fits)) == pytest.approx(0.48)
+    # a unique sentence has no look-alikes, whatever the other objects score
+    assert float(lookalike_loss(far, target, torch.tensor([[[True, False, False],
+                                                            [False, True, False]]]))) == 0.0
 
 
 def test_starting_from_a_trained_listener_keeps_what_it_knew(generated_scenes: Path,
@@ -142,6 +157,8 @@ def test_train_command_refuses_a_folder_without_scenes(tmp_path: Path) -> None:
                                    progress=False))
     with pytest.raises(TrainingError, match="saypick data generate"):
         train(GrounderTrainOptions(data=str(tmp_path / "nothing"), progress=False))
+    with pytest.raises(TrainingError, match="--lr must be in"):
+        train(GrounderTrainOptions(data=str(tmp_path), lr=0.0, progress=False))
 
 
 def test_a_missing_checkpoint_or_a_bad_option_is_a_clear_error(tmp_path: Path) -> None:

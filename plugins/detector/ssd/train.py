@@ -285,6 +285,8 @@ def _learning_rate(options: TrainOptions, step: int, total_steps: int) -> float:
 
 
 def _validate(options: TrainOptions) -> None:
+    if not 0.0 < options.lr <= 1.0:
+        raise TrainingError(f"--lr must be in (0, 1], not {options.lr}")
     if options.epochs < 1 or options.batch_size < 1:
         raise TrainingError("--epochs and --batch-size must be at least 1")
     if not 64 <= options.image_size <= 1024 or options.image_size % 32:

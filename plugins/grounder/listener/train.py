@@ -10,7 +10,10 @@ object. A sentence written to be ambiguous has no wrong objects among the ones i
 those are left out of (a), which is what teaches the scores of look-alikes to stay
 within the margin. (c) The same hinge on the summed scores of an ambiguous sentence and
 one of its clarifying answers, against every other object: how clarification is used.
-The destination classifier is trained with cross-entropy.
+(d) Not in the paper: an ambiguous sentence's look-alikes may score at most
+LOOKALIKE_GAP below its target, since leaving them out of (a) alone let the network rank
+one of them first by a wide gap and so answer without asking. The destination
+classifier is trained with cross-entropy.
 
 Auxiliary (training only): each candidate's vector also predicts the object's kind and
 colours, which the generator knows. The hinge alone teaches "the toy duck" slowly, from
@@ -64,6 +67,7 @@ DESTINATION_SENTENCES = 8  # per picture and step, for the destination classifie
 HARDEST_WEIGHT = 0.5  # of the hardest wrong pair's hinge, reached after HARDEST_RAMP epochs
 HARDEST_RAMP = 3  # the hardest-pair term from the first step collapses every score to one
 ATTRIBUTE_WEIGHT = 0.3  # of the kind and colour losses beside the hinges
+LOOKALIKE_GAP = 0.02  # under the default ambiguity margin (0.05): look-alikes are asked about
 KIND_NAMES = tuple(k.name for k in KINDS)
 COLOR_NAMES = tuple(PALETTE)
 
@@ -284,6 +288,18 @@ class AttributeHeads(nn.Module):
         return kind, (color * known).sum() / known.sum().clamp(min=1)
 
 
+def lookalike_loss(scores: torch.Tensor, target: torch.Tensor, fits: torch.Tensor
+                   ) -> torch.Tensor:
+    """(d): a sentence written ambiguous fits its look-alikes as well as its target, so
+    their scores (B, K, N) may fall at most LOOKALIKE_GAP below the target's: then the
+    margin rule sees the ambiguity. Mean over the look-alike pairs; 0 when there are none."""
+    lookalike = fits.clone()
+    lookalike.scatter_(2, target[..., None], False)
+    positive = scores.gather(2, target[..., None])
+    gaps = F.relu(positive - scores - LOOKALIKE_GAP) * lookalike
+    return gaps.sum() / lookalike.sum().clamp(min=1)
+
+
 def batch_loss(model: Listener, batch: Batch, hardest: float = HARDEST_WEIGHT,
                attributes: AttributeHeads | None = None,
                ) -> tuple[torch.Tensor, dict[str, float]]:
@@ -322,9 +338,12 @@ def batch_loss(model: Listener, batch: Batch, hardest: float = HARDEST_WEIGHT,
     ce = F.cross_entropy(logits, batch.destination[:, :d].reshape(-1), reduction="none")
     picked = valid[:, :d].reshape(-1)
     loss_destination = (ce * picked).sum() / picked.sum().clamp(min=1)
-    total = loss_object + loss_sentence + loss_clarified + 0.5 * loss_destination
+    loss_lookalike = lookalike_loss(scores, batch.target, batch.fits & valid[..., None])
+    total = (loss_object + loss_sentence + loss_clarified + loss_lookalike
+             + 0.5 * loss_destination)
     parts = {"object": loss_object, "sentence": loss_sentence,
-             "clarified": loss_clarified, "destination": loss_destination}
+             "clarified": loss_clarified, "lookalike": loss_lookalike,
+             "destination": loss_destination}
     if attributes is not None:
         parts["kind"], parts["color"] = attributes.loss(encoded[0], batch)
         total = total + ATTRIBUTE_WEIGHT * (parts["kind"] + parts["color"])
@@ -433,6 +452,8 @@ def scene_quadrants(scene: Scene) -> torch.Tensor:
 
 
 def _validate(options: GrounderTrainOptions) -> None:
+    if not 0.0 < options.lr <= 1.0:
+        raise TrainingError(f"--lr must be in (0, 1], not {options.lr}")
     if options.epochs < 1 or options.scenes_per_batch < 1 or options.sentences_per_scene < 1:
         raise TrainingError("--epochs, --scenes-per-batch and --sentences-per-scene must be "
                             "at least 1")
