@@ -243,13 +243,18 @@ def load_scenario(path: str | Path) -> Scenario:
 
 def protocol_answer(scenario: Scenario, instruction: InstructionSpec) -> str | None:
     """The simulated operator's reply where a file gives no answers (the paper's protocol):
-    another instruction for the same target, the one sharing the fewest words."""
+    another instruction for the same target, the one sharing the fewest words.
+
+    The paper's instructions were all written to be unique, so its replies always singled
+    the target out; here one written ambiguous (it has `answers`) is taken only when the
+    target has no other: as a reply it would point at the look-alikes just asked about."""
     words = set(_words(instruction.text))
     others = [
         i for i in scenario.instructions if i.target == instruction.target and i is not instruction
     ]
     if not others:
         return None
+    others = [i for i in others if not i.answers] or others
     return min(others, key=lambda i: len(words & set(_words(i.text)))).text
 
 

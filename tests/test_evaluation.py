@@ -174,12 +174,14 @@ instructions:
   - {text: "yellow bird please", target: duck, destination: tl,
      answers: ["the duck in the bottom right", "the yellow one"]}
   - {text: "shiny nothing here", target: ball, destination: tl}
+  - {text: "move the ball", target: ball, destination: tl, answers: ["the shiny one"]}
+  - {text: "the white ball in the corner", target: ball, destination: tl}
 """
 
 
 def test_the_reply_is_the_same_targets_sentence_sharing_fewest_words() -> None:
     scenario = parse_scenario(PROTOCOL, "protocol.yaml")
-    first, second, third, fourth, duck, ball = scenario.instructions
+    first, second, third, fourth, duck, *_ = scenario.instructions
     # it shares no word; "shiny nothing here" shares none either but is about another target
     assert clarification_replies(scenario, first, 2) == [fourth.text]
     # the first two share no word with it, the third two: the first in the file wins
@@ -188,8 +190,23 @@ def test_the_reply_is_the_same_targets_sentence_sharing_fewest_words() -> None:
     assert clarification_replies(scenario, third, 1) == [first.text]
     assert clarification_replies(scenario, duck, 2) == list(duck.answers)  # the file's own
     assert clarification_replies(scenario, duck, 1) == [duck.answers[0]]  # one per round
-    assert clarification_replies(scenario, ball, 2) == []  # no other sentence for the ball
     assert clarification_replies(scenario, second, 0) == []
+
+
+def test_the_reply_is_an_instruction_written_unique_when_the_target_has_one() -> None:
+    scenario = parse_scenario(PROTOCOL, "protocol.yaml")
+    ball, vague_ball, plain_ball = scenario.instructions[-3:]
+    # "move the ball" shares no word with "shiny nothing here", but it was written
+    # ambiguous: as a reply it would point at the look-alikes again
+    assert clarification_replies(scenario, ball, 2) == [plain_ball.text]
+    lone = parse_scenario(PROTOCOL.replace(
+        '  - {text: "the white ball in the corner", target: ball, destination: tl}\n', ""),
+        "lone.yaml")
+    # with no other instruction for the target, the ambiguous one is all there is
+    assert clarification_replies(lone, lone.instructions[5], 1) == [vague_ball.text]
+    alone = parse_scenario(PROTOCOL.split(
+        '  - {text: "move the ball"')[0], "alone.yaml")
+    assert clarification_replies(alone, alone.instructions[5], 2) == []  # nothing to say
 
 
 def test_ap50_ignores_slivers_as_voc_ignores_difficult_objects() -> None:

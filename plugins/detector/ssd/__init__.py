@@ -6,8 +6,8 @@ default) also reads the frame's depth map, as a height above the scene's floor. 
 
 * `checkpoint` — the trained weights (default `models/detector.pt`); a relative path is
   looked up from the working directory, then from the project root;
-* `score_threshold` — least objectness kept (default 0.05);
-* `nms_iou` — overlap above which the weaker of two boxes is dropped (default 0.55);
+* `score_threshold` — least objectness kept (default 0.3);
+* `nms_iou` — overlap above which the weaker of two boxes is dropped (default 0.45);
 * `max_detections` — at most this many boxes, best first (default 100).
 
 Train the weights with `saypick train detector` (docs/detector.md). torch is imported
@@ -27,11 +27,11 @@ TRAIN_HINT = ("saypick train detector --data data --out models/detector.pt "
               "(after `saypick data generate --split train` and `--split val`)")
 OPTION_DEFAULTS: dict[str, Any] = {
     "checkpoint": DEFAULT_CHECKPOINT,
-    # Measured on the validation split (docs/detector.md): a low threshold keeps the
-    # objects the network is unsure of, and a looser NMS keeps one of two objects that
-    # overlap in a pile; the grounder, not this cut, decides which box is meant.
-    "score_threshold": 0.05,
-    "nms_iou": 0.55,
+    # Chosen on the validation split by what the grounder makes of the boxes
+    # (docs/detector.md): a lower threshold and looser NMS raise AP50 by finding more of
+    # the half-hidden objects, but the weak boxes they add mislead the grounder more often.
+    "score_threshold": 0.3,
+    "nms_iou": 0.45,
     "max_detections": 100,
 }
 

@@ -106,7 +106,7 @@ class LoadedDetector:
     def uses_depth(self) -> bool:
         return self.config.in_channels == 4
 
-    def detect(self, rgb: np.ndarray, score_threshold: float = 0.05, nms_iou: float = 0.55,
+    def detect(self, rgb: np.ndarray, score_threshold: float = 0.3, nms_iou: float = 0.45,
                max_detections: int = 100,
                depth: np.ndarray | None = None) -> list[tuple[list[float], float]]:
         """Boxes [x, y, w, h] in the pixels of `rgb`, with their objectness, best first.

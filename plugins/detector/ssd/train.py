@@ -60,7 +60,7 @@ from training.generate import read_depth, scene_records
 POS_IOU, NEG_IOU = 0.5, 0.4
 NEG_PER_POS = 3
 EVAL_SCORE_THRESHOLD = 0.05  # AP needs the low-scored tail of the ranking too
-EVAL_NMS_IOU = 0.55  # the plugin's default
+EVAL_NMS_IOU = 0.55  # with the low threshold: the network's ranking, not the plugin's cut
 HEIGHT_NOISE = 0.01  # sd of the noise added to the height channel, in height units
 
 
