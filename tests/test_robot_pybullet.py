@@ -192,6 +192,7 @@ def test_a_scene_object_that_cannot_be_built_is_named(robot: PyBulletRobot) -> N
         robot.robot_load_scenario(scenario=scene(obj("odd", "tl", shape="unknown:9999")))
 
 
+@pytest.mark.skipif(not PUBLIC.is_dir(), reason=f"the public scenario files are not at {PUBLIC}")
 def test_public_scenes_build_with_every_object_in_its_box(robot: PyBulletRobot) -> None:
     for name in ("pub-01.yaml", "pub-19.yaml"):  # the most crowded and the most piled
         scenario = load_scenario(PUBLIC / name)
