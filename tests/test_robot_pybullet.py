@@ -14,12 +14,11 @@ import pytest
 import plugins.robot.pybullet as pybullet_plugin
 from orchestrator.hookspecs import REQUIRED_HOOKS
 from orchestrator.registry import PluginRegistry, Plugins
-from orchestrator.scenario import load_scenario
 from orchestrator.types import BOX_CODES, CancelToken, ObjectSpec, Scenario, Trajectory
 from plugins.robot.pybullet.backend import PyBulletRobot
 from plugins.robot.pybullet.workcell import SimulationError
+from training.scenes import sample_scene
 
-PUBLIC = Path(__file__).resolve().parents[2] / "shared" / "benchmark" / "public"
 CARTON = (0.12, 0.10, 0.05)
 
 
@@ -192,13 +191,13 @@ def test_a_scene_object_that_cannot_be_built_is_named(robot: PyBulletRobot) -> N
         robot.robot_load_scenario(scenario=scene(obj("odd", "tl", shape="unknown:9999")))
 
 
-@pytest.mark.skipif(not PUBLIC.is_dir(), reason=f"the public scenario files are not at {PUBLIC}")
-def test_public_scenes_build_with_every_object_in_its_box(robot: PyBulletRobot) -> None:
-    for name in ("pub-01.yaml", "pub-19.yaml"):  # the most crowded and the most piled
-        scenario = load_scenario(PUBLIC / name)
+def test_crowded_piled_scenes_build_with_every_object_in_its_box(robot: PyBulletRobot) -> None:
+    # the most crowded of the first generated scenes: up to 30 objects, piles on purpose
+    sampled = [sample_scene("train", 0, i).scenario for i in range(40)]
+    for scenario in sorted(sampled, key=lambda s: -len(s.objects))[:2]:
         robot.robot_load_scenario(scenario=scenario)
         boxes = {o.id: o.box for o in robot.robot_objects()}
-        assert boxes == {o.id: o.box for o in scenario.objects}, name
+        assert boxes == {o.id: o.box for o in scenario.objects}, scenario.name
 
 
 # --- camera --------------------------------------------------------------------------
