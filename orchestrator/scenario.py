@@ -247,7 +247,8 @@ def protocol_answer(scenario: Scenario, instruction: InstructionSpec) -> str | N
 
     The paper's instructions were all written to be unique, so its replies always singled
     the target out; here one written ambiguous (it has `answers`) is taken only when the
-    target has no other: as a reply it would point at the look-alikes just asked about."""
+    target has no instruction written unique: as a reply it would point at the look-alikes
+    just asked about."""
     words = set(_words(instruction.text))
     others = [
         i for i in scenario.instructions if i.target == instruction.target and i is not instruction
