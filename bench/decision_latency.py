@@ -34,6 +34,7 @@ from orchestrator.evaluation import (  # noqa: E402
     ground,
     load_scenarios,
 )
+from orchestrator.progress import ProgressBar  # noqa: E402
 
 PUBLIC = ROOT.parent / "shared" / "benchmark" / "public"
 TARGET_P50_MS = 100.0
@@ -45,6 +46,7 @@ def measure(args: argparse.Namespace) -> dict[str, list[float]]:
     times: dict[str, list[float]] = {"detection": [], "grounding": [], "total": []}
     objects, detected = [], []
     plugins = build_plugins(config, kinds=EVAL_KINDS)
+    bar = ProgressBar(len(scenarios), "latency", unit="scene")
     try:
         for n, scenario in enumerate(scenarios, start=1):
             frame = capture(plugins, scenario)
@@ -60,11 +62,10 @@ def measure(args: argparse.Namespace) -> dict[str, list[float]]:
                     times["total"].append(detect_ms + ground_ms)
             if scenario.instructions:
                 detected.append(len(detections))
-            sys.stderr.write(f"\rscenes {n}/{len(scenarios)}")
-            sys.stderr.flush()
+            bar.update(n)
     finally:
         plugins.close()
-        sys.stderr.write("\n")
+        bar.finish()
     chosen = config.plugins
     names = f"detector {chosen['detector'].name}, grounder {chosen['grounder'].name}"
     print(f"{len(scenarios)} scenes, {len(times['total']) // args.repeats} instructions x "

@@ -11,6 +11,7 @@ import torch
 
 from orchestrator.checkpoints import read_checkpoint
 from orchestrator.imaging import height_map
+from plugins.detector.ssd import OPTION_DEFAULTS as DEFAULTS  # the plugin's, in one place
 from plugins.detector.ssd.model import (
     DetectorConfig,
     SSDObjectness,
@@ -106,8 +107,9 @@ class LoadedDetector:
     def uses_depth(self) -> bool:
         return self.config.in_channels == 4
 
-    def detect(self, rgb: np.ndarray, score_threshold: float = 0.3, nms_iou: float = 0.45,
-               max_detections: int = 100,
+    def detect(self, rgb: np.ndarray, score_threshold: float = DEFAULTS["score_threshold"],
+               nms_iou: float = DEFAULTS["nms_iou"],
+               max_detections: int = DEFAULTS["max_detections"],
                depth: np.ndarray | None = None) -> list[tuple[list[float], float]]:
         """Boxes [x, y, w, h] in the pixels of `rgb`, with their objectness, best first.
         `depth` ((H, W) metres) is required by an RGB-D checkpoint, ignored otherwise."""
