@@ -78,7 +78,8 @@ def measure(args: argparse.Namespace) -> dict[str, list[float]]:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("scenarios", nargs="*", metavar="SCENARIO",
-                        help="scenario files or folders (default: the public benchmark)")
+                        help="scenario files or folders (default: ../shared/benchmark/public "
+                        "beside the checkout)")
     parser.add_argument("--config", help="configuration (default: the shipped default.yaml)")
     parser.add_argument("--plugins", metavar="KIND=NAME,...",
                         help="choose the detector and/or grounder")
