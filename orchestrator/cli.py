@@ -174,6 +174,9 @@ def build_parser() -> argparse.ArgumentParser:
     gr.add_argument("--init", metavar="CHECKPOINT",
                     help="start from this listener's weights (a new run on new data; "
                     "its vocabulary grows to the data's)")
+    gr.add_argument("--detector", metavar="CHECKPOINT",
+                    help="also train on the boxes this ssd-objectness checkpoint finds in "
+                    "the training pictures, for half of them (e.g. models/detector.pt)")
     gr.set_defaults(func=cmd_train_grounder)
     return parser
 
@@ -491,7 +494,7 @@ def cmd_train_grounder(args: argparse.Namespace) -> int:
         data=args.data, out=args.out, epochs=args.epochs,
         scenes_per_batch=args.scenes_per_batch, sentences_per_scene=args.sentences_per_scene,
         max_scenes=args.max_scenes, seed=args.seed, resume=args.resume, init=args.init,
-        max_minutes=args.max_minutes, lr=args.lr, progress=not args.quiet))
+        detector=args.detector, max_minutes=args.max_minutes, lr=args.lr, progress=not args.quiet))
     print(f"saypick: {args.out}: {result['epoch']} epochs trained")
     return EXIT_OK
 

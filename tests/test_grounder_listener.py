@@ -19,8 +19,12 @@ from plugins.grounder.listener.text import Vocabulary, tokenize, word_ngrams
 from plugins.grounder.listener.train import (
     AttributeHeads,
     GrounderTrainOptions,
+    Scene,
+    Sentence,
     TrainingError,
     batch_loss,
+    detector_candidates,
+    detector_proposer,
     load_split,
     lookalike_loss,
     make_batch,
@@ -30,6 +34,7 @@ from plugins.grounder.listener.train import (
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "models" / "grounder.pt"
+SHIPPED_DETECTOR = ROOT / "models" / "detector.pt"
 
 
 def test_a_misspelt_word_shares_most_of_its_spelling_with_the_word() -> None:
@@ -103,6 +108,62 @@ def test_an_ambiguous_sentence_is_penalised_only_when_a_look_alike_falls_far_beh
     # a unique sentence has no look-alikes, whatever the other objects score
     assert float(lookalike_loss(far, target, torch.tensor([[[True, False, False],
                                                             [False, True, False]]]))) == 0.0
+
+
+def _two_object_scene() -> Scene:
+    scene = Scene("two", np.zeros((64, 64, 3), np.uint8), np.zeros((64, 64), np.float16),
+                  np.array([[0, 0, 20, 20], [40, 40, 20, 20]], np.float32),
+                  np.array([0, 1]), np.full((2, 11), -1.0, np.float32))
+    scene.sentences = [Sentence("the first", 0, 0, [0], [], True),
+                       Sentence("the second", 1, 1, [1], ["the other one"], True)]
+    return scene
+
+
+def test_detector_boxes_are_labelled_by_the_object_they_box() -> None:
+    scene = _two_object_scene()
+    proposals = np.array([[1, 1, 19, 19],     # object 0, well boxed
+                          [0, 0, 18, 20],     # object 0 again: a duplicate
+                          [20, 20, 10, 10]],  # on nothing
+                         np.float32)
+    found = detector_candidates(scene, proposals)
+    # object 1 was missed: its ground-truth box is appended so its sentences still train
+    assert found.boxes.shape == (4, 4) and found.boxes[3].tolist() == [40, 40, 20, 20]
+    assert found.primary.tolist() == [0, 3]
+    assert found.owner.tolist() == [0, 0, -1, 1]
+    batch = make_batch([scene], Vocabulary.build(["the first", "the second", "the other one"]),
+                       2, np.random.default_rng(0), jitter=False)
+    assert batch.scenes.mask.sum() == 2  # without proposals: the truth, one box per object
+    scene.proposals = proposals
+    rng = np.random.default_rng(0)
+    while True:  # half the pictures with proposals use them; draw until one does
+        batch = make_batch([scene], Vocabulary.build(["the first", "the second"]), 2, rng,
+                           jitter=False)
+        if batch.scenes.mask.sum() == 4:
+            break
+    assert sorted(batch.target[0].tolist()) == [0, 3]  # each object's own box
+    first = batch.target[0].tolist().index(0)  # the sentence about object 0
+    # the duplicate is neither right nor wrong for a sentence about object 0 ...
+    assert batch.neutral[0, first].tolist() == [False, True, False, False]
+    # ... but a wrong box for one about object 1, like the box on nothing
+    assert batch.neutral[0, 1 - first].tolist() == [False] * 4
+    assert batch.kinds[0].tolist() == [0, 0, -100, 1]
+
+
+def test_training_on_the_shipped_detectors_boxes(generated_scenes: Path, tmp_path: Path
+                                                 ) -> None:
+    propose = detector_proposer(SHIPPED_DETECTOR)
+    scenes = load_split(generated_scenes / "train", progress=False, limit=2, proposer=propose)
+    assert all(sc.proposals is not None and len(sc.proposals) >= 5 for sc in scenes)
+    out = tmp_path / "grounder.pt"
+    state = train(GrounderTrainOptions(data=str(generated_scenes), out=str(out), epochs=1,
+                                       scenes_per_batch=3, sentences_per_scene=8,
+                                       init=str(SHIPPED), detector=str(SHIPPED_DETECTOR),
+                                       progress=False), log=open("/dev/null", "w"))  # noqa: SIM115
+    assert state["options"]["detector"] == str(SHIPPED_DETECTOR)
+    assert np.isfinite(state["history"][0]["loss"])
+    with pytest.raises(TrainingError, match="--detector .*nothing.pt"):
+        train(GrounderTrainOptions(data=str(generated_scenes), detector="nothing.pt",
+                                   progress=False))
 
 
 def test_starting_from_a_trained_listener_keeps_what_it_knew(generated_scenes: Path,

@@ -6,8 +6,8 @@ default) also reads the frame's depth map, as a height above the scene's floor. 
 
 * `checkpoint` — the trained weights (default `models/detector.pt`); a relative path is
   looked up from the working directory, then from the project root;
-* `score_threshold` — least objectness kept (default 0.3);
-* `nms_iou` — overlap above which the weaker of two boxes is dropped (default 0.45);
+* `score_threshold` — least objectness kept (default 0.15);
+* `nms_iou` — overlap above which the weaker of two boxes is dropped (default 0.5);
 * `max_detections` — at most this many boxes, best first (default 100).
 
 Train the weights with `saypick train detector` (docs/detector.md). torch is imported
@@ -27,11 +27,13 @@ TRAIN_HINT = ("saypick train detector --data data --out models/detector.pt "
               "(after `saypick data generate --split train` and `--split val`)")
 OPTION_DEFAULTS: dict[str, Any] = {
     "checkpoint": DEFAULT_CHECKPOINT,
-    # Chosen on the validation split by what the grounder makes of the boxes
-    # (docs/detector.md): a lower threshold and looser NMS raise AP50 by finding more of
-    # the half-hidden objects, but the weak boxes they add mislead the grounder more often.
-    "score_threshold": 0.3,
-    "nms_iou": 0.45,
+    # Chosen by what the grounder makes of the boxes (docs/detector.md): a lower threshold
+    # and looser NMS find more of the half-hidden objects (AP50 up), and the weak boxes
+    # they add, which a listener trained on ground truth alone took for objects, cost a
+    # listener trained on this detector's boxes too little to lose them; much lower
+    # (0.05) they still do.
+    "score_threshold": 0.15,
+    "nms_iou": 0.5,
     "max_detections": 100,
 }
 

@@ -20,6 +20,16 @@ colours, which the generator knows. The hinge alone teaches "the toy duck" slowl
 which of twenty crops it beat; naming the kind of every object in every picture gives the
 crop CNN a direct signal, so the vectors the cosine compares carry what the nouns and
 colour words need.
+
+Candidate boxes: the ground truth, jittered like a detector's; and with `--detector`,
+for half the pictures of every batch, the boxes that detector finds in them (at its
+loosest setting, PROPOSAL_THRESHOLD / PROPOSAL_NMS). At run time the listener scores the
+detector's boxes, not the truth: half boxes, one box over two objects, a second box on
+one object. Trained on the truth alone it never saw those, and every extra box the
+detector kept misled it (docs/grounder.md). A detector box stands for the object it
+overlaps with IoU >= 0.5 (the best such box per object; further ones are duplicates,
+neither right nor wrong); boxes on no object are wrong for every sentence; an object the
+detector missed keeps its ground-truth box, so every sentence still has its target.
 """
 
 from __future__ import annotations
@@ -27,6 +37,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -68,6 +79,10 @@ HARDEST_WEIGHT = 0.5  # of the hardest wrong pair's hinge, reached after HARDEST
 HARDEST_RAMP = 3  # the hardest-pair term from the first step collapses every score to one
 ATTRIBUTE_WEIGHT = 0.3  # of the kind and colour losses beside the hinges
 LOOKALIKE_GAP = 0.02  # under the default ambiguity margin (0.05): look-alikes are asked about
+PROPOSAL_THRESHOLD = 0.05  # the detector's loosest useful setting: all the weak boxes too
+PROPOSAL_NMS = 0.55
+PROPOSAL_SHARE = 0.5  # of the pictures of a batch that use detector boxes, with --detector
+PROPOSAL_IOU = 0.5  # a detector box at this IoU with an object stands for it (eval's rule)
 KIND_NAMES = tuple(k.name for k in KINDS)
 COLOR_NAMES = tuple(PALETTE)
 
@@ -84,6 +99,7 @@ class GrounderTrainOptions:
     max_minutes: float | None = None
     max_scenes: int | None = None  # use only the first N training scenes (quick runs, tests)
     init: str | None = None  # start from this listener's weights (a new run, new vocabulary)
+    detector: str | None = None  # also train on this ssd-objectness checkpoint's boxes
     lr: float = 2e-3
     weight_decay: float = 1e-4
     min_pixels: int = 30
@@ -112,23 +128,47 @@ class Scene:
     kinds: np.ndarray  # (N,) index into KIND_NAMES
     colors: np.ndarray  # (N, len(COLOR_NAMES)) 0/1; all -1 where the object keeps its look
     sentences: list[Sentence] = field(default_factory=list)
+    proposals: np.ndarray | None = None  # (M, 4) [x, y, w, h] px: a detector's boxes
+
+
+# (rgb, depth in metres) -> the detector's boxes [x, y, w, h] px, best first
+Proposer = Callable[[np.ndarray, np.ndarray], list[list[float]]]
 
 
 def load_split(folder: str | Path, min_pixels: int = 30, limit: int | None = None,
-               progress: bool = True) -> list[Scene]:
-    """Every generated scene of a split folder (NAME.json + .png + .depth.npz + .yaml)."""
+               progress: bool = True, proposer: Proposer | None = None) -> list[Scene]:
+    """Every generated scene of a split folder (NAME.json + .png + .depth.npz + .yaml);
+    with a `proposer`, each scene also keeps the boxes it finds in the picture."""
     folder = Path(folder)
     records = scene_records(folder)[:limit]
-    bar = ProgressBar(len(records), f"loading {folder.name}", unit="scene", enabled=progress)
+    label = f"loading {folder.name}" + (" + detecting" if proposer else "")
+    bar = ProgressBar(len(records), label, unit="scene", enabled=progress)
     scenes = []
     for count, path in enumerate(records, start=1):
-        scenes.append(_load_scene(folder, path, min_pixels))
+        scenes.append(_load_scene(folder, path, min_pixels, proposer))
         bar.update(count)
     bar.finish()
     return scenes
 
 
-def _load_scene(folder: Path, path: Path, min_pixels: int) -> Scene:
+def detector_proposer(checkpoint: str | Path) -> Proposer:
+    """An ssd-objectness checkpoint's boxes at its loosest setting (PROPOSAL_*)."""
+    from plugins.detector.ssd.detect import LoadedDetector
+
+    try:
+        detector = LoadedDetector.from_checkpoint(checkpoint)
+    except (OSError, ValueError) as exc:
+        raise TrainingError(f"--detector {checkpoint}: {exc}") from exc
+
+    def propose(rgb: np.ndarray, depth: np.ndarray) -> list[list[float]]:
+        found = detector.detect(rgb, PROPOSAL_THRESHOLD, PROPOSAL_NMS, depth=depth)
+        return [box for box, _ in found]
+
+    return propose
+
+
+def _load_scene(folder: Path, path: Path, min_pixels: int,
+                proposer: Proposer | None = None) -> Scene:
     record = json.loads(path.read_text(encoding="utf-8"))
     image = folder / record.get("image", f"{path.stem}.png")
     bgr = cv2.imread(str(image), cv2.IMREAD_COLOR)
@@ -162,6 +202,9 @@ def _load_scene(folder: Path, path: Path, min_pixels: int) -> Scene:
                   height_map(depth).astype(np.float16), np.asarray(boxes, np.float32),
                   np.asarray(kinds, np.int64), np.asarray(colors, np.float32).reshape(
                       len(boxes), len(COLOR_NAMES)))
+    if proposer is not None:
+        found = proposer(scene.rgb, depth)
+        scene.proposals = np.asarray(found, np.float32).reshape(len(found), 4)
     instructions = record["instructions"]
     if len(answers) != len(instructions):
         raise TrainingError(f"{scenario}: {len(answers)} instructions, but {path.name} has "
@@ -185,6 +228,52 @@ def jitter_boxes(boxes: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     w = w * np.exp(rng.normal(0, 0.08, len(boxes)))
     h = h * np.exp(rng.normal(0, 0.08, len(boxes)))
     return np.column_stack([cx - w / 2, cy - h / 2, w, h]).astype(np.float32)
+
+
+def _iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Pairwise IoU of (P, 4) and (N, 4) [x, y, w, h] boxes -> (P, N)."""
+    ix = np.clip(np.minimum(a[:, None, 0] + a[:, None, 2], b[None, :, 0] + b[None, :, 2])
+                 - np.maximum(a[:, None, 0], b[None, :, 0]), 0, None)
+    iy = np.clip(np.minimum(a[:, None, 1] + a[:, None, 3], b[None, :, 1] + b[None, :, 3])
+                 - np.maximum(a[:, None, 1], b[None, :, 1]), 0, None)
+    inter = ix * iy
+    union = (a[:, 2] * a[:, 3])[:, None] + (b[:, 2] * b[:, 3])[None, :] - inter
+    return np.where(union > 0, inter / np.maximum(union, 1e-9), 0.0)
+
+
+@dataclass
+class Candidates:
+    """The boxes a picture's sentences are trained against, and what each one boxes."""
+
+    boxes: np.ndarray  # (M, 4) [x, y, w, h] px
+    primary: np.ndarray  # (N,) per object, the index of the box that stands for it
+    owner: np.ndarray  # (M,) the object a box is on (IoU >= PROPOSAL_IOU), or -1
+
+
+def ground_truth_candidates(scene: Scene, rng: np.random.Generator) -> Candidates:
+    n = len(scene.boxes)
+    return Candidates(jitter_boxes(scene.boxes, rng), np.arange(n), np.arange(n))
+
+
+def detector_candidates(scene: Scene, proposals: np.ndarray) -> Candidates:
+    """The detector's boxes, each object standing on its best-overlapping one (greedy, by
+    IoU), then the ground-truth boxes of the objects no detector box covers."""
+    n = len(scene.boxes)
+    iou = _iou_matrix(proposals, scene.boxes) if len(proposals) and n else np.zeros((0, n))
+    primary = np.full(n, -1, np.int64)
+    taken = np.zeros(len(proposals), bool)
+    for flat in np.argsort(-iou, axis=None):
+        box, obj = divmod(int(flat), n)
+        if iou[box, obj] < PROPOSAL_IOU:
+            break
+        if primary[obj] < 0 and not taken[box]:
+            primary[obj], taken[box] = box, True
+    owner = np.where(iou.max(1, initial=0.0) >= PROPOSAL_IOU, iou.argmax(1) if n else -1, -1)
+    owner[primary[primary >= 0]] = np.flatnonzero(primary >= 0)
+    missed = np.flatnonzero(primary < 0)
+    primary[missed] = len(proposals) + np.arange(len(missed))
+    boxes = np.concatenate([proposals.reshape(-1, 4), scene.boxes[missed]]).astype(np.float32)
+    return Candidates(boxes, primary, np.concatenate([owner, missed]).astype(np.int64))
 
 
 def _encode_grid(vocab: Vocabulary, texts: list[list[str]]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -224,6 +313,7 @@ class Batch:
     target: torch.Tensor  # (B, K) long
     destination: torch.Tensor  # (B, K) long
     fits: torch.Tensor  # (B, K, N) bool: the sentence fits this object (target included)
+    neutral: torch.Tensor  # (B, K, N) bool: a second box on an object the sentence fits
     quadrant: torch.Tensor  # (B, K) long: the target's box
     kinds: torch.Tensor  # (B, N) long, -100 on padding
     colors: torch.Tensor  # (B, N, C) 0/1, -1 where unknown or padding
@@ -231,10 +321,20 @@ class Batch:
 
 def make_batch(scenes: list[Scene], vocab: Vocabulary, per_scene: int,
                rng: np.random.Generator, jitter: bool) -> Batch:
-    features, chosen = [], []
+    """Sentences of `scenes` against their candidates: ground truth (jittered when
+    `jitter`), or for PROPOSAL_SHARE of the scenes with proposals, the detector's boxes."""
+    features, chosen, sets = [], [], []
     for scene in scenes:
-        boxes = jitter_boxes(scene.boxes, rng) if jitter else scene.boxes
-        features.append(scene_features(scene.rgb, scene.heights.astype(np.float32), boxes))
+        if scene.proposals is not None and rng.random() < PROPOSAL_SHARE:
+            found = detector_candidates(scene, scene.proposals)
+        elif jitter:
+            found = ground_truth_candidates(scene, rng)
+        else:
+            n = len(scene.boxes)
+            found = Candidates(scene.boxes, np.arange(n), np.arange(n))
+        sets.append(found)
+        features.append(scene_features(scene.rgb, scene.heights.astype(np.float32),
+                                       found.boxes))
         picks = rng.choice(len(scene.sentences), min(per_scene, len(scene.sentences)),
                            replace=False)
         chosen.append([scene.sentences[i] for i in picks])
@@ -255,20 +355,25 @@ def make_batch(scenes: list[Scene], vocab: Vocabulary, per_scene: int,
     target = torch.zeros(b, k, dtype=torch.long)
     destination = torch.zeros(b, k, dtype=torch.long)
     fits = torch.zeros(b, k, n, dtype=torch.bool)
+    neutral = torch.zeros(b, k, n, dtype=torch.bool)
     quadrant = torch.zeros(b, k, dtype=torch.long)
-    for i, (c, f) in enumerate(zip(chosen, features, strict=True)):
+    for i, (c, f, found) in enumerate(zip(chosen, features, sets, strict=True)):
         for j, s in enumerate(c):
             valid[i, j] = True
-            target[i, j], destination[i, j] = s.target, s.destination
-            fits[i, j, s.candidates] = True
-            quadrant[i, j] = f.quadrant[s.target]
+            target[i, j], destination[i, j] = int(found.primary[s.target]), s.destination
+            fits[i, j, found.primary[s.candidates]] = True
+            covers = np.isin(found.owner, s.candidates)
+            covers[found.primary[s.candidates]] = False
+            neutral[i, j, :len(covers)] = torch.from_numpy(covers)
+            quadrant[i, j] = f.quadrant[target[i, j]]
     kinds = torch.full((b, n), -100, dtype=torch.long)
     colors = torch.full((b, n, len(COLOR_NAMES)), -1.0)
-    for i, scene in enumerate(scenes):
-        kinds[i, :len(scene.kinds)] = torch.from_numpy(scene.kinds)
-        colors[i, :len(scene.kinds)] = torch.from_numpy(scene.colors)
+    for i, (scene, found) in enumerate(zip(scenes, sets, strict=True)):
+        on = np.flatnonzero(found.owner >= 0)  # boxes on no object have neither
+        kinds[i, on] = torch.from_numpy(scene.kinds[found.owner[on]])
+        colors[i, on] = torch.from_numpy(scene.colors[found.owner[on]])
     return Batch(batch, ids, grams, answer_ids, answer_grams, answer_of, answer_valid, valid,
-                 target, destination, fits, quadrant, kinds, colors)
+                 target, destination, fits, neutral, quadrant, kinds, colors)
 
 
 class AttributeHeads(nn.Module):
@@ -309,7 +414,7 @@ def batch_loss(model: Listener, batch: Batch, hardest: float = HARDEST_WEIGHT,
     positive = scores.gather(2, batch.target[..., None])[..., 0]  # (B, K)
     valid = batch.valid
     # (a) wrong objects: real candidates the sentence does not fit
-    wrong_object = mask[:, None, :] & ~batch.fits & valid[..., None]
+    wrong_object = mask[:, None, :] & ~batch.fits & ~batch.neutral & valid[..., None]
     loss_object = _hinge(positive, scores, wrong_object, hardest)
     # (b) wrong sentences: another sentence of the picture that does not fit this target
     k = scores.shape[1]
@@ -324,7 +429,8 @@ def batch_loss(model: Listener, batch: Batch, hardest: float = HARDEST_WEIGHT,
     summed = scores.gather(1, index) + replies  # (B, A, N)
     target = batch.target.gather(1, batch.answer_of)
     summed_positive = summed.gather(2, target[..., None])[..., 0]
-    others = mask[:, None, :].expand_as(summed).clone()
+    others = mask[:, None, :] & ~batch.neutral.gather(1, batch.answer_of[..., None].expand(
+        -1, -1, n))
     others.scatter_(2, target[..., None], False)
     loss_clarified = _hinge(summed_positive, summed, others & batch.answer_valid[..., None],
                             hardest)
@@ -467,8 +573,9 @@ def train(options: GrounderTrainOptions, log: Any = None) -> dict[str, Any]:
     _validate(options)
     out = Path(options.out)
     device = training_device()
+    proposer = detector_proposer(options.detector) if options.detector else None
     scenes = load_split(Path(options.data) / "train", options.min_pixels, options.max_scenes,
-                        options.progress)
+                        options.progress, proposer)
     val_dir = Path(options.data) / "val"
     val = load_split(val_dir, options.min_pixels, 60, options.progress) \
         if val_dir.is_dir() else []
