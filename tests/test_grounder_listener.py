@@ -275,3 +275,23 @@ def test_the_shipped_model_scores_every_detection_and_clarifications_add_up(
                        np.add(first.object_scores, reply.object_scores), atol=1e-5)
     assert set(first.destination_scores) == {"tl", "tr", "bl", "br"}
     assert sum(first.destination_scores.values()) == pytest.approx(1.0, abs=1e-5)
+
+
+def test_grounding_the_same_frame_again_gives_what_a_fresh_frame_gives(
+        shipped: ListenerGrounder, generated_scenes: Path) -> None:
+    # clarifications reuse the frame's candidate features; the scores must not notice
+    frame, detections, _ = _frame_and_boxes(generated_scenes)
+    sentences = ["the red thing", "the one on the left"]
+    first = shipped.grounder_ground(sentences=sentences, frame=frame, detections=detections)
+    again = shipped.grounder_ground(sentences=sentences, frame=frame, detections=detections)
+    assert again.object_scores == first.object_scores
+    copied = CameraFrame(frame.rgb.copy(), frame.depth.copy(), frame.camera)
+    fresh = shipped.grounder_ground(sentences=sentences, frame=copied, detections=detections)
+    assert np.allclose(again.object_scores, fresh.object_scores, atol=1e-6)
+    # fewer boxes on the same frame are a new candidate set, with its own relations
+    fewer = shipped.grounder_ground(sentences=sentences, frame=copied,
+                                    detections=detections[:-1])
+    assert len(fewer.object_scores) == len(detections) - 1
+    alone = ListenerGrounder({"checkpoint": str(SHIPPED)}).grounder_ground(
+        sentences=sentences, frame=copied, detections=detections[:-1])
+    assert np.allclose(fewer.object_scores, alone.object_scores, atol=1e-6)

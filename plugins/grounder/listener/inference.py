@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -10,11 +10,29 @@ import torch
 
 from orchestrator.checkpoints import read_checkpoint
 from orchestrator.imaging import height_map
-from plugins.grounder.listener.features import scene_features
-from plugins.grounder.listener.model import CHECKPOINT_FORMAT, Listener, ListenerConfig, collate
+from plugins.grounder.listener.features import SceneFeatures, scene_features
+from plugins.grounder.listener.model import (
+    CHECKPOINT_FORMAT,
+    Listener,
+    ListenerConfig,
+    SceneBatch,
+    collate,
+)
 from plugins.grounder.listener.text import Vocabulary
 
 SURE_DESTINATION = 0.5  # below this the instruction's own box guess yields to the replies
+
+
+@dataclass
+class _Seen:
+    """One frame's candidates as the network read them, kept for the next sentence."""
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    boxes: list[list[float]]
+    features: SceneFeatures
+    batch: SceneBatch
+    encoded: tuple[torch.Tensor, torch.Tensor]
 
 
 @dataclass
@@ -22,6 +40,9 @@ class LoadedListener:
     model: Listener
     vocab: Vocabulary
     meta: dict
+    # The last frame's candidate features and vectors: a clarification grounds the same
+    # frame and boxes again with one more sentence, and these are most of the cost.
+    _seen: _Seen | None = field(default=None, repr=False)
 
     @classmethod
     def from_checkpoint(cls, path: str | Path) -> LoadedListener:
@@ -40,10 +61,10 @@ class LoadedListener:
             raise ValueError("listener: no sentence to ground")
         if not boxes:
             return [], [0.25] * 4
-        features = scene_features(rgb, height_map(depth), np.asarray(boxes, np.float32))
-        batch = collate([features])
+        seen = self._read(rgb, depth, boxes)
+        features, batch = seen.features, seen.batch
         ids, grams = self.vocab.encode(sentences)
-        scores = self.model.scores(batch, ids[None], grams[None])[0]  # (S, N)
+        scores = self.model.scores(batch, ids[None], grams[None], seen.encoded)[0]  # (S, N)
         total = scores.sum(0)
         best = int(total.argmax())
         where = features.quadrant[best].repeat(len(sentences))
@@ -54,3 +75,17 @@ class LoadedListener:
         if len(sentences) > 1 and float(destination.max()) < SURE_DESTINATION:
             destination = torch.softmax(torch.log(probs.clamp(min=1e-6)).sum(0), -1)
         return [float(s) for s in total], [float(p) for p in destination]
+
+    def _read(self, rgb: np.ndarray, depth: np.ndarray, boxes: list[list[float]]) -> _Seen:
+        """The candidates' features and vectors, reused when the same frame arrays (the
+        very objects, not equal copies: a frame is never changed once taken) come back
+        with the same boxes."""
+        seen = self._seen
+        if (seen is not None and seen.rgb is rgb and seen.depth is depth
+                and seen.boxes == boxes):
+            return seen
+        features = scene_features(rgb, height_map(depth), np.asarray(boxes, np.float32))
+        batch = collate([features])
+        self._seen = _Seen(rgb, depth, [list(b) for b in boxes], features, batch,
+                           self.model.objects(batch))
+        return self._seen
