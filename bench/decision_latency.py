@@ -33,6 +33,7 @@ from orchestrator.evaluation import (  # noqa: E402
     eval_config,
     ground,
     load_scenarios,
+    retaken,
 )
 from orchestrator.progress import ProgressBar  # noqa: E402
 
@@ -53,8 +54,9 @@ def measure(args: argparse.Namespace) -> dict[str, list[float]]:
             objects.append(len(scenario.objects))
             for spec in scenario.instructions:
                 for attempt in range(args.repeats + 1):
-                    detections, detect_ms = detect(plugins, frame)
-                    _, ground_ms = ground(plugins, frame, detections, [spec.text])
+                    shot = retaken(frame)  # a new picture each time: nothing read is reused
+                    detections, detect_ms = detect(plugins, shot)
+                    _, ground_ms = ground(plugins, shot, detections, [spec.text])
                     if attempt == 0:  # the warm-up
                         continue
                     times["detection"].append(detect_ms)

@@ -142,6 +142,13 @@ def capture(plugins: Plugins, scenario: Scenario) -> CameraFrame:
     return frame
 
 
+def retaken(frame: CameraFrame) -> CameraFrame:
+    """The same picture in new arrays, as a fresh capture would give it. A grounder may
+    keep what it read of a frame for the next sentence about it (a clarification); each
+    instruction is timed and scored as a new decision, reading the picture anew."""
+    return dataclasses.replace(frame, rgb=frame.rgb.copy(), depth=frame.depth.copy())
+
+
 def detect(plugins: Plugins, frame: CameraFrame) -> tuple[list[Detection], float]:
     """The detector's boxes and its wall-clock milliseconds."""
     start = time.perf_counter()
@@ -226,7 +233,8 @@ def evaluate_instruction(plugins: Plugins, seen: Observation, spec: InstructionS
         scores = list(grounding.object_scores)
         return candidates(scores, dialogue.object_margin) if scores else []
 
-    grounding, ground_ms = ground(plugins, seen.frame, seen.detections, [spec.text])
+    frame = retaken(seen.frame)  # this instruction's own look; its clarifications share it
+    grounding, ground_ms = ground(plugins, frame, seen.detections, [spec.text])
     scores = list(grounding.object_scores)
     ranked = candidates(scores, math.inf) if scores else []  # every detection, best first
     chosen = shortlist(grounding)
@@ -238,7 +246,7 @@ def evaluate_instruction(plugins: Plugins, seen: Observation, spec: InstructionS
         sentences = [spec.text]
         for reply in clarification_replies(seen.scenario, spec, dialogue.max_clarifications):
             sentences.append(reply)
-            again, _ = ground(plugins, seen.frame, seen.detections, sentences)
+            again, _ = ground(plugins, frame, seen.detections, sentences)
             still = shortlist(again)
             correct_after = overlap(still[0]) >= IOU_RIGHT
             if len(still) == 1:

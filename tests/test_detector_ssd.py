@@ -284,10 +284,33 @@ def test_a_missing_checkpoint_says_how_to_train_one(tmp_path: Path) -> None:
 
 def test_unknown_or_bad_options_are_refused(trained: Path) -> None:
     with pytest.raises(ValueError, match="unknown option 'threshold'.*allowed: checkpoint, "
-                                         "max_detections, nms_iou, score_threshold"):
+                                         "flip, max_detections, nms_iou, score_threshold"):
         SSDObjectnessDetector({"threshold": 0.5})
     with pytest.raises(ValueError, match="'nms_iou' must be a number in"):
         SSDObjectnessDetector({"checkpoint": str(trained), "nms_iou": 1.5})
+    with pytest.raises(ValueError, match="'flip' must be true or false, not 'yes'"):
+        SSDObjectnessDetector({"checkpoint": str(trained), "flip": "yes"})
+
+
+def test_with_flip_a_mirrored_picture_gets_the_mirrored_boxes(data_root: Path) -> None:
+    # every anchor reads the picture and its mirror image: the detector is then exactly
+    # symmetric, where one reading alone is not
+    frame = _frame(data_root)
+    width = frame.rgb.shape[1]
+    mirrored = CameraFrame(rgb=np.ascontiguousarray(frame.rgb[:, ::-1]),
+                           depth=np.ascontiguousarray(frame.depth[:, ::-1]), camera=frame.camera)
+
+    def boxes(flip: bool, seen: CameraFrame, mirror: bool) -> np.ndarray:
+        found = SSDObjectnessDetector({"flip": flip}).detector_detect(frame=seen)
+        return np.array([(width - d.box.x - d.box.w if mirror else d.box.x, d.box.y,
+                          d.box.w, d.box.h) for d in found])
+
+    def same(a: np.ndarray, b: np.ndarray) -> bool:  # the same boxes, in any order
+        return len(a) == len(b) and all(np.abs(b - box).max(1).min() < 0.05 for box in a)
+
+    assert len(boxes(True, frame, False)) >= 5
+    assert same(boxes(True, frame, False), boxes(True, mirrored, True))
+    assert not same(boxes(False, frame, False), boxes(False, mirrored, True))
 
 
 def test_train_command_refuses_a_folder_without_scenes(tmp_path: Path,

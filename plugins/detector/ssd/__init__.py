@@ -8,7 +8,9 @@ default) also reads the frame's depth map, as a height above the scene's floor. 
   looked up from the working directory, then from the project root;
 * `score_threshold` — least objectness kept (default 0.15);
 * `nms_iou` — overlap above which the weaker of two boxes is dropped (default 0.5);
-* `max_detections` — at most this many boxes, best first (default 100).
+* `max_detections` — at most this many boxes, best first (default 100);
+* `flip` — also read the mirror image and average every anchor's two boxes and scores
+  (default false; true doubles the detector's time).
 
 Train the weights with `saypick train detector` (docs/detector.md). torch is imported
 only when the plugin is constructed, so listing plugins stays fast.
@@ -35,6 +37,10 @@ OPTION_DEFAULTS: dict[str, Any] = {
     "score_threshold": 0.15,
     "nms_iou": 0.5,
     "max_detections": 100,
+    # Also read the mirror image and average every anchor's two readings: better-placed
+    # boxes (AP50 +0.5 on val) for twice the detector's time, and on the generated splits
+    # the grounder makes no more of them (docs/detector.md), so off by default.
+    "flip": False,
 }
 
 
@@ -54,6 +60,11 @@ class SSDObjectnessDetector:
             raise ValueError(f"ssd-objectness detector: 'max_detections' must be an integer "
                              f">= 1, not {limit!r}")
         self.max_detections = limit
+        flip = options.get("flip", OPTION_DEFAULTS["flip"])
+        if not isinstance(flip, bool):
+            raise ValueError(f"ssd-objectness detector: 'flip' must be true or false, "
+                             f"not {flip!r}")
+        self.flip = flip
         self.checkpoint = file_option(owner, options, OPTION_DEFAULTS, "checkpoint")
         if not self.checkpoint.is_file():
             raise ValueError(f"ssd-objectness detector: no checkpoint at {self.checkpoint}; "
@@ -69,7 +80,7 @@ class SSDObjectnessDetector:
     @hookimpl
     def detector_detect(self, frame: CameraFrame) -> list[Detection]:
         found = self.detector.detect(frame.rgb, self.score_threshold, self.nms_iou,
-                                     self.max_detections, depth=frame.depth)
+                                     self.max_detections, depth=frame.depth, flip=self.flip)
         return [Detection(box=BBox(*box), score=score) for box, score in found]
 
 

@@ -18,6 +18,7 @@ from plugins.detector.ssd.model import (
     anchors,
     cxcywh_to_xyxy,
     decode,
+    mirrored_anchors,
     nms,
 )
 
@@ -54,6 +55,14 @@ def network_input(images: torch.Tensor, heights: torch.Tensor | None) -> torch.T
     return rgb if heights is None else torch.cat([rgb, heights.float()], 1)
 
 
+def _raw(model: SSDObjectness, anchor_boxes: torch.Tensor, images: torch.Tensor
+         ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per anchor, the decoded (cx, cy, w, h) box and the objectness: (N, A, 4), (N, A)."""
+    offsets, logits = model(images)
+    scores = torch.softmax(logits.float(), -1)[..., 1].cpu()
+    return decode(offsets.float().cpu(), anchor_boxes), scores
+
+
 @torch.no_grad()
 def predict(
     model: SSDObjectness,
@@ -62,12 +71,24 @@ def predict(
     score_threshold: float,
     nms_iou: float,
     max_detections: int,
+    mirror: torch.Tensor | None = None,
 ) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """Network input (N, C, S, S) (see network_input) -> per image (xyxy normalised boxes, scores),
-    best first, after thresholding, NMS and the cap."""
-    offsets, logits = model(images)
-    scores = torch.softmax(logits.float(), -1)[..., 1].cpu()
-    boxes = cxcywh_to_xyxy(decode(offsets.float().cpu(), anchor_boxes)).clamp(0.0, 1.0)
+    best first, after thresholding, NMS and the cap.
+
+    With `mirror` (mirrored_anchors of the model's config), each image is also read
+    flipped left-right, and every anchor's box and objectness are the mean of its own and
+    its mirror anchor's in the flipped reading: two looks at every object."""
+    if mirror is None:
+        centred, scores = _raw(model, anchor_boxes, images)
+    else:
+        both, both_scores = _raw(model, anchor_boxes, torch.cat([images, images.flip(3)]))
+        n = len(images)
+        flipped = both[n:, mirror].clone()
+        flipped[..., 0] = 1.0 - flipped[..., 0]
+        centred = (both[:n] + flipped) / 2
+        scores = (both_scores[:n] + both_scores[n:, mirror]) / 2
+    boxes = cxcywh_to_xyxy(centred).clamp(0.0, 1.0)
     out = []
     for b, s in zip(boxes, scores, strict=True):
         keep = s >= score_threshold
@@ -110,9 +131,11 @@ class LoadedDetector:
     def detect(self, rgb: np.ndarray, score_threshold: float = DEFAULTS["score_threshold"],
                nms_iou: float = DEFAULTS["nms_iou"],
                max_detections: int = DEFAULTS["max_detections"],
-               depth: np.ndarray | None = None) -> list[tuple[list[float], float]]:
+               depth: np.ndarray | None = None,
+               flip: bool = DEFAULTS["flip"]) -> list[tuple[list[float], float]]:
         """Boxes [x, y, w, h] in the pixels of `rgb`, with their objectness, best first.
-        `depth` ((H, W) metres) is required by an RGB-D checkpoint, ignored otherwise."""
+        `depth` ((H, W) metres) is required by an RGB-D checkpoint, ignored otherwise;
+        `flip` also reads the mirror image and averages the two (see predict)."""
         height, width = rgb.shape[:2]
         side = self.config.image_size
         heights = None
@@ -122,8 +145,9 @@ class LoadedDetector:
                                  "(in_channels 4): detect() needs the frame's depth map")
             heights = depth_tensor(depth, side)[None]
         image = network_input(image_tensor(rgb, side)[None], heights)
+        mirror = mirrored_anchors(self.config) if flip else None
         boxes, scores = predict(self.model, self.anchor_boxes, image.to(self.device),
-                                score_threshold, nms_iou, max_detections)[0]
+                                score_threshold, nms_iou, max_detections, mirror)[0]
         scale = torch.tensor([width, height, width, height], dtype=torch.float32)
         pixels = (boxes * scale).tolist()
         return [([x0, y0, x1 - x0, y1 - y0], float(score))

@@ -154,6 +154,20 @@ def anchors(config: DetectorConfig) -> torch.Tensor:
     return torch.cat(out, 0)
 
 
+def mirrored_anchors(config: DetectorConfig) -> torch.Tensor:
+    """(A,) long: for each anchor, the index of its left-right mirror image (the same
+    row, size and aspect ratio, the column counted from the other side). Cell centres
+    are symmetric about the image's middle, so every anchor has one."""
+    out, start = [], 0
+    for stride in config.strides:
+        cells = math.ceil(config.image_size / stride)
+        per_cell = config.anchors_per_cell
+        index = torch.arange(cells * cells * per_cell).reshape(cells, cells, per_cell)
+        out.append(index.flip(1).reshape(-1) + start)
+        start += cells * cells * per_cell
+    return torch.cat(out)
+
+
 # --- box utilities (no torchvision) -------------------------------------------------
 
 

@@ -81,6 +81,8 @@ ATTRIBUTE_WEIGHT = 0.3  # of the kind and colour losses beside the hinges
 LOOKALIKE_GAP = 0.02  # under the default ambiguity margin (0.05): look-alikes are asked about
 PROPOSAL_THRESHOLD = 0.05  # the detector's loosest useful setting: all the weak boxes too
 PROPOSAL_NMS = 0.55
+PROPOSAL_FLIP = False  # one reading, as the shipped listener was trained (run time averages
+# the mirror image's reading in too, which moves boxes by a pixel or two)
 PROPOSAL_SHARE = 0.5  # of the pictures of a batch that use detector boxes, with --detector
 PROPOSAL_IOU = 0.5  # a detector box at this IoU with an object stands for it (eval's rule)
 KIND_NAMES = tuple(k.name for k in KINDS)
@@ -161,7 +163,8 @@ def detector_proposer(checkpoint: str | Path) -> Proposer:
         raise TrainingError(f"--detector {checkpoint}: {exc}") from exc
 
     def propose(rgb: np.ndarray, depth: np.ndarray) -> list[list[float]]:
-        found = detector.detect(rgb, PROPOSAL_THRESHOLD, PROPOSAL_NMS, depth=depth)
+        found = detector.detect(rgb, PROPOSAL_THRESHOLD, PROPOSAL_NMS, depth=depth,
+                                flip=PROPOSAL_FLIP)
         return [box for box, _ in found]
 
     return propose
