@@ -130,6 +130,8 @@ def test_detector_boxes_are_labelled_by_the_object_they_box() -> None:
     assert found.boxes.shape == (4, 4) and found.boxes[3].tolist() == [40, 40, 20, 20]
     assert found.primary.tolist() == [0, 3]
     assert found.owner.tolist() == [0, 0, -1, 1]
+    nothing = detector_candidates(scene, np.zeros((0, 4), np.float32))  # every object missed
+    assert nothing.boxes.tolist() == scene.boxes.tolist() and nothing.primary.tolist() == [0, 1]
     batch = make_batch([scene], Vocabulary.build(["the first", "the second", "the other one"]),
                        2, np.random.default_rng(0), jitter=False)
     assert batch.scenes.mask.sum() == 2  # without proposals: the truth, one box per object

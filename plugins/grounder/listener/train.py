@@ -262,7 +262,8 @@ def detector_candidates(scene: Scene, proposals: np.ndarray) -> Candidates:
     """The detector's boxes, each object standing on its best-overlapping one (greedy, by
     IoU), then the ground-truth boxes of the objects no detector box covers."""
     n = len(scene.boxes)
-    iou = _iou_matrix(proposals, scene.boxes) if len(proposals) and n else np.zeros((0, n))
+    iou = (_iou_matrix(proposals, scene.boxes) if len(proposals) and n
+           else np.zeros((len(proposals), n)))
     primary = np.full(n, -1, np.int64)
     taken = np.zeros(len(proposals), bool)
     for flat in np.argsort(-iou, axis=None):
