@@ -85,7 +85,9 @@ class RobotSpec:
 
     @hookspec(firstresult=True)
     def robot_capture(self) -> CameraFrame:
-        """One top-down RGB + depth frame."""
+        """One top-down RGB + depth frame, in arrays of its own that nothing changes
+        afterwards (a grounder may keep what it read of a frame, by identity, for the
+        next sentence about the same frame): a camera that reuses its buffer copies it."""
 
     @hookspec(firstresult=True)
     def robot_joint_positions(self) -> tuple[float, ...]:

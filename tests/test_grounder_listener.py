@@ -163,6 +163,11 @@ def test_training_on_the_shipped_detectors_boxes(generated_scenes: Path, tmp_pat
                                        progress=False), log=open("/dev/null", "w"))  # noqa: SIM115
     assert state["options"]["detector"] == str(SHIPPED_DETECTOR)
     assert np.isfinite(state["history"][0]["loss"])
+    # resuming without naming the detector goes on with its boxes
+    state = train(GrounderTrainOptions(data=str(generated_scenes), out=str(out), epochs=2,
+                                       scenes_per_batch=3, sentences_per_scene=8, resume=True,
+                                       progress=False), log=open("/dev/null", "w"))  # noqa: SIM115
+    assert state["epoch"] == 2 and state["options"]["detector"] == str(SHIPPED_DETECTOR)
     with pytest.raises(TrainingError, match="--detector .*nothing.pt"):
         train(GrounderTrainOptions(data=str(generated_scenes), detector="nothing.pt",
                                    progress=False))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -124,6 +125,11 @@ class LoadedDetector:
         meta = {k: data.get(k) for k in ("epoch", "epochs", "history", "options")}
         return cls(model, config, anchors(config), torch.device(device), meta)
 
+    @functools.cached_property
+    def mirror(self) -> torch.Tensor:
+        """Each anchor's left-right mirror anchor, for detect(flip=True)."""
+        return mirrored_anchors(self.config)
+
     @property
     def uses_depth(self) -> bool:
         return self.config.in_channels == 4
@@ -145,7 +151,7 @@ class LoadedDetector:
                                  "(in_channels 4): detect() needs the frame's depth map")
             heights = depth_tensor(depth, side)[None]
         image = network_input(image_tensor(rgb, side)[None], heights)
-        mirror = mirrored_anchors(self.config) if flip else None
+        mirror = self.mirror if flip else None
         boxes, scores = predict(self.model, self.anchor_boxes, image.to(self.device),
                                 score_threshold, nms_iou, max_detections, mirror)[0]
         scale = torch.tensor([width, height, width, height], dtype=torch.float32)

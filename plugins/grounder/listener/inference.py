@@ -86,6 +86,7 @@ class LoadedListener:
             return seen
         features = scene_features(rgb, height_map(depth), np.asarray(boxes, np.float32))
         batch = collate([features])
-        self._seen = _Seen(rgb, depth, [list(b) for b in boxes], features, batch,
-                           self.model.objects(batch))
-        return self._seen
+        seen = _Seen(rgb, depth, [list(b) for b in boxes], features, batch,
+                     self.model.objects(batch))
+        self._seen = seen
+        return seen

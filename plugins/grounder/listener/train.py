@@ -81,8 +81,8 @@ ATTRIBUTE_WEIGHT = 0.3  # of the kind and colour losses beside the hinges
 LOOKALIKE_GAP = 0.02  # under the default ambiguity margin (0.05): look-alikes are asked about
 PROPOSAL_THRESHOLD = 0.05  # the detector's loosest useful setting: all the weak boxes too
 PROPOSAL_NMS = 0.55
-PROPOSAL_FLIP = False  # one reading, as the shipped listener was trained (run time averages
-# the mirror image's reading in too, which moves boxes by a pixel or two)
+PROPOSAL_FLIP = False  # one reading: the detector's default, and how the shipped listener
+# was trained
 PROPOSAL_SHARE = 0.5  # of the pictures of a batch that use detector boxes, with --detector
 PROPOSAL_IOU = 0.5  # a detector box at this IoU with an object stands for it (eval's rule)
 KIND_NAMES = tuple(k.name for k in KINDS)
@@ -159,7 +159,7 @@ def detector_proposer(checkpoint: str | Path) -> Proposer:
 
     try:
         detector = LoadedDetector.from_checkpoint(checkpoint)
-    except (OSError, ValueError) as exc:
+    except (OSError, RuntimeError, KeyError, ValueError) as exc:
         raise TrainingError(f"--detector {checkpoint}: {exc}") from exc
 
     def propose(rgb: np.ndarray, depth: np.ndarray) -> list[list[float]]:
@@ -577,16 +577,19 @@ def train(options: GrounderTrainOptions, log: Any = None) -> dict[str, Any]:
     _validate(options)
     out = Path(options.out)
     device = training_device()
+    state: dict[str, Any] | None = None
+    if options.resume and out.is_file():
+        state = read_training_checkpoint(out, "listener", CHECKPOINT_FORMAT, "--resume")
+        # a resumed run goes on with the boxes it began with, whatever the command says
+        options.detector = state["options"].get("detector") or options.detector
     proposer = detector_proposer(options.detector) if options.detector else None
     scenes = load_split(Path(options.data) / "train", options.min_pixels, options.max_scenes,
                         options.progress, proposer)
     val_dir = Path(options.data) / "val"
     val = load_split(val_dir, options.min_pixels, 60, options.progress) \
         if val_dir.is_dir() else []
-    state: dict[str, Any] | None = None
     start: dict[str, Any] | None = None
-    if options.resume and out.is_file():
-        state = read_training_checkpoint(out, "listener", CHECKPOINT_FORMAT, "--resume")
+    if state is not None:
         vocab = Vocabulary(state["vocab"])
         config = ListenerConfig(**state["config"])
     else:
