@@ -27,6 +27,15 @@ def number_option(owner: str, options: Mapping[str, Any], defaults: Mapping[str,
     return float(value)
 
 
+def flag_option(owner: str, options: Mapping[str, Any], defaults: Mapping[str, Any],
+                key: str) -> bool:
+    """options[key] (or its default) as true or false, else a ValueError saying so."""
+    value = options.get(key, defaults[key])
+    if not isinstance(value, bool):
+        raise ValueError(f"{owner}: '{key}' must be true or false, not {value!r}")
+    return value
+
+
 def file_option(owner: str, options: Mapping[str, Any], defaults: Mapping[str, Any],
                 key: str) -> Path:
     """A file path option: relative paths are looked up in the working directory first,

@@ -21,7 +21,7 @@ from __future__ import annotations
 from typing import Any
 
 from orchestrator.hookspecs import hookimpl
-from orchestrator.options import file_option, number_option, reject_unknown
+from orchestrator.options import file_option, flag_option, number_option, reject_unknown
 from orchestrator.types import BBox, CameraFrame, Detection
 
 DEFAULT_CHECKPOINT = "models/detector.pt"
@@ -29,11 +29,9 @@ TRAIN_HINT = ("saypick train detector --data data --out models/detector.pt "
               "(after `saypick data generate --split train` and `--split val`)")
 OPTION_DEFAULTS: dict[str, Any] = {
     "checkpoint": DEFAULT_CHECKPOINT,
-    # Chosen by what the grounder makes of the boxes (docs/detector.md): a lower threshold
-    # and looser NMS find more of the half-hidden objects (AP50 up), and the weak boxes
-    # they add, which a listener trained on ground truth alone took for objects, cost a
-    # listener trained on this detector's boxes too little to lose them; much lower
-    # (0.05) they still do.
+    # Chosen by what the grounder makes of the boxes (docs/detector.md): a lower cut and
+    # looser NMS find more half-hidden objects, and a listener trained on this detector's
+    # boxes is hardly misled by the weak ones they add; at 0.05 it is.
     "score_threshold": 0.15,
     "nms_iou": 0.5,
     "max_detections": 100,
@@ -60,11 +58,7 @@ class SSDObjectnessDetector:
             raise ValueError(f"ssd-objectness detector: 'max_detections' must be an integer "
                              f">= 1, not {limit!r}")
         self.max_detections = limit
-        flip = options.get("flip", OPTION_DEFAULTS["flip"])
-        if not isinstance(flip, bool):
-            raise ValueError(f"ssd-objectness detector: 'flip' must be true or false, "
-                             f"not {flip!r}")
-        self.flip = flip
+        self.flip = flag_option(owner, options, OPTION_DEFAULTS, "flip")
         self.checkpoint = file_option(owner, options, OPTION_DEFAULTS, "checkpoint")
         if not self.checkpoint.is_file():
             raise ValueError(f"ssd-objectness detector: no checkpoint at {self.checkpoint}; "

@@ -253,9 +253,11 @@ class Candidates:
     owner: np.ndarray  # (M,) the object a box is on (IoU >= PROPOSAL_IOU), or -1
 
 
-def ground_truth_candidates(scene: Scene, rng: np.random.Generator) -> Candidates:
+def ground_truth_candidates(scene: Scene, rng: np.random.Generator | None) -> Candidates:
+    """One box per object, jittered like a detector's when given a generator."""
     n = len(scene.boxes)
-    return Candidates(jitter_boxes(scene.boxes, rng), np.arange(n), np.arange(n))
+    boxes = jitter_boxes(scene.boxes, rng) if rng is not None else scene.boxes
+    return Candidates(boxes, np.arange(n), np.arange(n))
 
 
 def detector_candidates(scene: Scene, proposals: np.ndarray) -> Candidates:
@@ -331,11 +333,8 @@ def make_batch(scenes: list[Scene], vocab: Vocabulary, per_scene: int,
     for scene in scenes:
         if scene.proposals is not None and rng.random() < PROPOSAL_SHARE:
             found = detector_candidates(scene, scene.proposals)
-        elif jitter:
-            found = ground_truth_candidates(scene, rng)
         else:
-            n = len(scene.boxes)
-            found = Candidates(scene.boxes, np.arange(n), np.arange(n))
+            found = ground_truth_candidates(scene, rng if jitter else None)
         sets.append(found)
         features.append(scene_features(scene.rgb, scene.heights.astype(np.float32),
                                        found.boxes))
