@@ -179,6 +179,9 @@ class Observation:
     detections: list[Detection]
     detect_ms: float
     truth: dict[str, dict[str, Any]]  # object id -> {"bbox": [x, y, w, h] | None, "visible_px"}
+    # what AP50 is measured on: the detector's whole ranking (detector_rank), or its
+    # detections where it gives no ranking
+    ranking: list[Detection] = field(default_factory=list)
 
     @property
     def min_visible_px(self) -> float:
@@ -201,7 +204,9 @@ def observe(plugins: Plugins, scenario: Scenario) -> Observation:
     detections, detect_ms = detect(plugins, frame)
     assert frame.truth is not None  # capture() checked
     truth = image_boxes(np.asarray(frame.truth.labels), frame.truth.object_ids)
-    return Observation(scenario, frame, detections, detect_ms, truth)
+    ranking = plugins.detector.detector_rank(frame=frame)
+    ranking = detections if ranking is None else list(ranking)
+    return Observation(scenario, frame, detections, detect_ms, truth, ranking)
 
 
 # --- one instruction ----------------------------------------------------------------
@@ -281,6 +286,11 @@ class EvalResult:
     scenes: int
     truth_objects: int  # ground-truth boxes behind detection_ap50
     unique: int  # instructions written to be unique (no answers in the file)
+    # of truth_objects, the ones some box of the detector's operating cut overlaps at 0.5
+    truth_found: int = 0
+    boxes_per_scene: float = 0.0  # at the operating cut, as the grounder gets them
+    ranked_per_scene: float = 0.0  # in the ranking AP50 was measured on
+    ranked: bool = False  # the detector gave a ranking of its own (detector_rank)
     plugins: dict[str, str] = field(default_factory=dict)  # kind -> name
     dialogue: DialogueConfig = field(default_factory=DialogueConfig)
 
@@ -330,13 +340,18 @@ def evaluate(scenarios: Sequence[Scenario], config: Config, progress: bool = Fal
     unique: list[bool] = []
     latencies: list[float] = []
     frames_detected, frames_truth, frames_ignored = [], [], []
+    found, boxes, ranked = 0, 0, False
     try:
         for done, scenario in enumerate(scenarios, start=1):
             seen = observe(plugins, scenario)
             objects, slivers = seen.detection_truth()
-            frames_detected.append([(d.box.as_list(), d.score) for d in seen.detections])
+            frames_detected.append([(d.box.as_list(), d.score) for d in seen.ranking])
             frames_truth.append(objects)
             frames_ignored.append(slivers)
+            boxes += len(seen.detections)
+            ranked = ranked or seen.ranking is not seen.detections
+            found += sum(any(d.box.iou(BBox(*map(float, truth))) >= IOU_RIGHT
+                             for d in seen.detections) for truth in objects)
             for spec in scenario.instructions:
                 record, ground_ms = evaluate_instruction(plugins, seen, spec, config.dialogue)
                 records.append(record)
@@ -355,6 +370,11 @@ def evaluate(scenarios: Sequence[Scenario], config: Config, progress: bool = Fal
         records=records,
         scenes=len(scenarios),
         truth_objects=sum(len(t) for t in frames_truth),
+        truth_found=found,
+        boxes_per_scene=boxes / len(scenarios) if scenarios else 0.0,
+        ranked_per_scene=(sum(len(d) for d in frames_detected) / len(scenarios)
+                          if scenarios else 0.0),
+        ranked=ranked,
         unique=sum(unique),
         plugins={kind: config.plugins[kind].name for kind in EVAL_KINDS},
         dialogue=config.dialogue,
@@ -406,6 +426,15 @@ def format_tables(result: EvalResult) -> str:
     latency = ("n/a" if p50 is None
                else f"p50 {p50:.1f} ms, p95 {p95:.1f} ms over {n} instructions")
     lines += ["", f"decision latency (detector on the scene + first grounding): {latency}"]
+    if result.truth_objects:
+        found = (f"{result.truth_found} of the {result.truth_objects} objects "
+                 f"({100.0 * result.truth_found / result.truth_objects:.1f}%, IoU >= 0.5)")
+        lines.append(
+            f"detection: AP50 over the detector's whole ranking, {result.ranked_per_scene:.1f}"
+            f" boxes per scene; the grounder gets the {result.boxes_per_scene:.1f} above "
+            f"its cut, which box {found}" if result.ranked else
+            f"detection: AP50 over the detector's {result.boxes_per_scene:.1f} boxes per "
+            f"scene (it gives no ranking beyond them), which box {found}")
     return "\n".join(lines)
 
 

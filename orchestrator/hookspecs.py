@@ -52,6 +52,13 @@ class DetectorSpec:
     def detector_detect(self, frame: CameraFrame) -> list[Detection]:
         """Find candidate objects in an RGB(-D) frame, each with an objectness score."""
 
+    @hookspec(firstresult=True)
+    def detector_rank(self, frame: CameraFrame) -> list[Detection]:
+        """Optional: every box the detector scores, best first, without the operating
+        score cut of detector_detect (down to a floor near zero). Average precision
+        integrates over all thresholds, so `saypick eval` measures AP50 on this ranking
+        where a detector gives one, and on detector_detect's boxes where it does not."""
+
 
 class GrounderSpec:
     @hookspec(firstresult=True)

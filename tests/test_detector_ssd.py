@@ -217,6 +217,22 @@ def test_plugin_returns_sorted_pixel_boxes_inside_the_image(data_root: Path,
     assert 256 < max(d.box.x + d.box.w for d in wide) <= 512 + 1e-3
 
 
+def test_the_ranking_is_the_detections_without_the_score_cut(data_root: Path) -> None:
+    """AP50 is measured on detector_rank: the grounder's boxes must be its head."""
+    frame = _frame(data_root)
+    ranking = SSDObjectnessDetector({}).detector_rank(frame=frame)  # the shipped model
+    scores = [d.score for d in ranking]
+    assert len(ranking) > 10 and scores == sorted(scores, reverse=True)
+    assert min(scores) >= 0.01
+    middle = min(len(scores) // 2, 50)  # under the default cap of 100 detections
+    cut = (scores[middle] + scores[middle + 1]) / 2
+    assert scores[middle] > cut > scores[middle + 1]
+    found = SSDObjectnessDetector({"score_threshold": cut}).detector_detect(frame=frame)
+    head = [d for d in ranking if d.score >= cut]
+    assert 0 < len(found) < len(ranking)
+    assert [d.box.as_list() for d in found] == [d.box.as_list() for d in head]
+
+
 def test_a_depth_checkpoint_needs_the_depth(data_root: Path, trained: Path) -> None:
     detector = LoadedDetector.from_checkpoint(trained)
     frame = _frame(data_root)

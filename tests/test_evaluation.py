@@ -72,6 +72,9 @@ def test_eval_figures_are_the_records_summed_up(tmp_path: Path) -> None:
     assert out.returncode == 0, out.stderr
     assert "Table I" in out.stdout and "Table II" in out.stdout
     assert "decision latency" in out.stdout
+    # the oracle gives no ranking of its own: AP50 is measured on its boxes, which find all
+    assert "AP50 over the detector's 6.0 boxes per scene (it gives no ranking" in out.stdout
+    assert "box 6 of the 6 objects (100.0%" in out.stdout
     data = json.loads(out_json.read_text())
     assert set(data) == SUMMARY_KEYS | {"records"}
     records = data["records"]

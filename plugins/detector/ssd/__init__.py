@@ -25,6 +25,10 @@ from orchestrator.options import file_option, flag_option, number_option, reject
 from orchestrator.types import BBox, CameraFrame, Detection
 
 DEFAULT_CHECKPOINT = "models/detector.pt"
+# detector_rank goes down to this objectness: lower adds boxes but no AP50 (0.001 and
+# 0.01 measure the same on the public files)
+RANK_FLOOR = 0.01
+RANK_LIMIT = 300
 TRAIN_HINT = ("saypick train detector --data data --out models/detector.pt "
               "(after `saypick data generate --split train` and `--split val`)")
 OPTION_DEFAULTS: dict[str, Any] = {
@@ -75,6 +79,14 @@ class SSDObjectnessDetector:
     def detector_detect(self, frame: CameraFrame) -> list[Detection]:
         found = self.detector.detect(frame.rgb, self.score_threshold, self.nms_iou,
                                      self.max_detections, depth=frame.depth, flip=self.flip)
+        return [Detection(box=BBox(*box), score=score) for box, score in found]
+
+    @hookimpl
+    def detector_rank(self, frame: CameraFrame) -> list[Detection]:
+        # the same boxes as detector_detect above its cut: greedy NMS only ever drops a
+        # box for a better-scored one
+        found = self.detector.detect(frame.rgb, RANK_FLOOR, self.nms_iou, RANK_LIMIT,
+                                     depth=frame.depth, flip=self.flip)
         return [Detection(box=BBox(*box), score=score) for box, score in found]
 
 
