@@ -165,6 +165,9 @@ def build_parser() -> argparse.ArgumentParser:
     det.add_argument("--image-size", type=int, default=384, help="network input side, pixels")
     det.add_argument("--depth", action=argparse.BooleanOptionalAction, default=True,
                      help="also feed the depth map as a height channel")
+    det.add_argument("--init", metavar="CHECKPOINT",
+                     help="start from this detector's weights (a new run, e.g. at another "
+                     "--image-size; its input channels are kept)")
     det.set_defaults(func=cmd_train_detector)
     gr = train_sub.add_parser("grounder", help="the listener grounder (docs/grounder.md)")
     _training_arguments(gr, "models/grounder.pt", 30, "figures")
@@ -481,7 +484,7 @@ def cmd_train_detector(args: argparse.Namespace) -> int:
                                 batch_size=args.batch_size, image_size=args.image_size,
                                 seed=args.seed, resume=args.resume,
                                 max_minutes=args.max_minutes, depth=args.depth,
-                                lr=args.lr, progress=not args.quiet))
+                                lr=args.lr, init=args.init, progress=not args.quiet))
     print(f"saypick: {args.out}: {result['epoch']} epochs trained")
     return EXIT_OK
 

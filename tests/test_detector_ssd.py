@@ -180,6 +180,28 @@ def test_training_checkpoints_and_resume_continues_the_epoch_count(
     assert any(line.startswith("epoch 2/2: loss") and "val AP50" in line for line in lines)
 
 
+def test_init_starts_a_new_run_from_a_detectors_weights_at_another_size(
+        data_root: Path, trained: Path, tmp_path: Path) -> None:
+    out = tmp_path / "bigger.pt"
+    train(TrainOptions(data=str(data_root), out=str(out), epochs=1, batch_size=3,
+                       image_size=SMALL + 32, init=str(trained), lr=1e-9, progress=False),
+          log=lambda _: None)
+    start, now = (torch.load(p, weights_only=False) for p in (trained, out))
+    assert now["config"]["image_size"] == SMALL + 32 and now["epoch"] == 1
+    assert now["config"]["in_channels"] == start["config"]["in_channels"]
+    assert [(i["checkpoint"], i["epochs"], i["image_size"]) for i in now["init_history"]] == [
+        (str(trained), 1, SMALL)]
+    # a learning rate of ~0 leaves the convolutions where --init had them
+    convs = [k for k, v in start["model"].items() if k.endswith("weight") and v.dim() == 4]
+    assert convs and all(torch.allclose(now["model"][k], start["model"][k], atol=1e-6)
+                         for k in convs)
+    with pytest.raises(TrainingError, match="--init starts a new run and --resume"):
+        train(TrainOptions(data=str(data_root), out=str(out), init=str(trained), resume=True))
+    with pytest.raises(TrainingError, match=f"--init {tmp_path / 'none.pt'}"):
+        train(TrainOptions(data=str(data_root), out=str(out), init=str(tmp_path / "none.pt"),
+                           progress=False), log=lambda _: None)
+
+
 def _frame(data_root: Path) -> CameraFrame:
     record = json.loads(next((data_root / "train").glob("train-*.json")).read_text())
     bgr = cv2.imread(str(data_root / "train" / record["image"]))

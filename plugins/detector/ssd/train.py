@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -79,6 +79,9 @@ class TrainOptions:
     min_pixels: int = 30
     depth: bool = True  # RGB + height map (4 input channels) rather than RGB only
     progress: bool = True
+    # start from this detector's weights: a new run (epochs, schedule and optimizer
+    # afresh), at --image-size, which may differ (anchors are fractions of the side)
+    init: str | None = None
 
 
 # --- data ---------------------------------------------------------------------------
@@ -294,6 +297,8 @@ def _validate(options: TrainOptions) -> None:
                             f"not {options.image_size}")
     if options.max_minutes is not None and options.max_minutes <= 0:
         raise TrainingError("--max-minutes must be positive")
+    if options.init and options.resume:
+        raise TrainingError("--init starts a new run and --resume continues one: give one")
 
 
 def train(options: TrainOptions, log: Any = None) -> dict[str, Any]:
@@ -324,6 +329,14 @@ def train(options: TrainOptions, log: Any = None) -> dict[str, Any]:
         if (config.in_channels == 4) != options.depth:
             say(f"resuming with the checkpoint's input, "
                 f"{'RGB + depth' if config.in_channels == 4 else 'RGB only'}")
+    elif options.init:
+        start = read_training_checkpoint(options.init, "ssd-objectness", CHECKPOINT_FORMAT,
+                                         "--init")
+        config = replace(DetectorConfig.from_dict(start["config"]),
+                         image_size=options.image_size)
+        if (config.in_channels == 4) != options.depth:
+            say(f"starting from --init's input, "
+                f"{'RGB + depth' if config.in_channels == 4 else 'RGB only'}")
     else:
         config = DetectorConfig(image_size=options.image_size,
                                 in_channels=4 if options.depth else 3)
@@ -335,6 +348,15 @@ def train(options: TrainOptions, log: Any = None) -> dict[str, Any]:
                                   weight_decay=options.weight_decay)
     history: list[dict[str, Any]] = []
     first_epoch = 0
+    init_history: list[dict[str, Any]] = []
+    if checkpoint is not None:
+        init_history = list(checkpoint.get("init_history", []))
+    elif options.init:
+        model.load_state_dict(start["model"])
+        init_history = [*start.get("init_history", []),
+                        {"checkpoint": options.init, "epochs": int(start["epoch"]),
+                         "image_size": int(start["config"]["image_size"]),
+                         "history": list(start.get("history", []))}]
     if checkpoint is not None:
         model.load_state_dict(checkpoint["model"])
         saved = checkpoint.get("optimizer") or load_resume_state(out, int(checkpoint["epoch"]))
@@ -416,6 +438,7 @@ def train(options: TrainOptions, log: Any = None) -> dict[str, Any]:
             "optimizer": None,  # beside the file: it would triple the shipped checkpoint
             "epoch": epoch + 1,
             "epochs": options.epochs, "history": history,
+            "init_history": init_history,  # the runs the weights started from, oldest first
             "options": {k: v for k, v in asdict(options).items() if k != "progress"},
         })
         save_resume_state(out, epoch + 1,
