@@ -94,9 +94,11 @@ def predict(
     for b, s in zip(boxes, scores, strict=True):
         keep = s >= score_threshold
         b, s = b[keep], s[keep]
-        if len(s) > PRE_NMS_TOP_K:
-            top = torch.topk(s, PRE_NMS_TOP_K).indices
-            b, s = b[top], s[top]
+        # a stable sort: a confident network ties many scores at 1.0, and ties must break
+        # the same way (by anchor) whatever the threshold, so that a lower cut only adds
+        # boxes below the higher one's (detector_rank against detector_detect)
+        top = torch.argsort(s, descending=True, stable=True)[:PRE_NMS_TOP_K]
+        b, s = b[top], s[top]
         # boxes clamped to nothing (off the image) are not objects
         real = ((b[:, 2] - b[:, 0]) > 1e-4) & ((b[:, 3] - b[:, 1]) > 1e-4)
         b, s = b[real], s[real]

@@ -211,7 +211,7 @@ def nms(boxes: torch.Tensor, scores: torch.Tensor, iou_threshold: float) -> torc
     """Greedy non-maximum suppression of (N, 4) xyxy boxes: indices kept, best first."""
     if boxes.numel() == 0:
         return torch.zeros(0, dtype=torch.long)
-    order = torch.argsort(scores, descending=True)
+    order = torch.argsort(scores, descending=True, stable=True)  # ties keep their order
     overlaps = box_iou(boxes[order], boxes[order]) > iou_threshold
     suppressed = torch.zeros(len(order), dtype=torch.bool)
     keep = []
