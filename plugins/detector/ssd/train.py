@@ -348,17 +348,10 @@ def train(options: TrainOptions, log: Any = None) -> dict[str, Any]:
                                   weight_decay=options.weight_decay)
     history: list[dict[str, Any]] = []
     first_epoch = 0
-    init_history: list[dict[str, Any]] = []
-    if checkpoint is not None:
-        init_history = list(checkpoint.get("init_history", []))
-    elif options.init:
-        model.load_state_dict(start["model"])
-        init_history = [*start.get("init_history", []),
-                        {"checkpoint": options.init, "epochs": int(start["epoch"]),
-                         "image_size": int(start["config"]["image_size"]),
-                         "history": list(start.get("history", []))}]
+    init_history: list[dict[str, Any]] = []  # the runs the weights started from
     if checkpoint is not None:
         model.load_state_dict(checkpoint["model"])
+        init_history = list(checkpoint.get("init_history", []))
         saved = checkpoint.get("optimizer") or load_resume_state(out, int(checkpoint["epoch"]))
         if saved is not None:
             optimizer.load_state_dict(saved)
@@ -371,6 +364,12 @@ def train(options: TrainOptions, log: Any = None) -> dict[str, Any]:
             say(f"{out}: already trained for {first_epoch} epochs; give a larger --epochs "
                 f"to continue")
             return {"epoch": first_epoch, "history": history, "seconds_per_epoch": None}
+    elif options.init:
+        model.load_state_dict(start["model"])
+        init_history = [*start.get("init_history", []),
+                        {"checkpoint": options.init, "epochs": int(start["epoch"]),
+                         "image_size": int(start["config"]["image_size"]),
+                         "history": list(start.get("history", []))}]
 
     train_set = load_scenes(train_folder, config.image_size, options.min_pixels, with_depth)
     val_folder = data / "val"
