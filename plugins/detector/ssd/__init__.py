@@ -77,15 +77,16 @@ class SSDObjectnessDetector:
 
     @hookimpl
     def detector_detect(self, frame: CameraFrame) -> list[Detection]:
-        found = self.detector.detect(frame.rgb, self.score_threshold, self.nms_iou,
-                                     self.max_detections, depth=frame.depth, flip=self.flip)
-        return [Detection(box=BBox(*box), score=score) for box, score in found]
+        return self._boxes(frame, self.score_threshold, self.max_detections)
 
     @hookimpl
     def detector_rank(self, frame: CameraFrame) -> list[Detection]:
         # the same boxes as detector_detect above its cut: greedy NMS only ever drops a
         # box for a better-scored one
-        found = self.detector.detect(frame.rgb, RANK_FLOOR, self.nms_iou, RANK_LIMIT,
+        return self._boxes(frame, RANK_FLOOR, RANK_LIMIT)
+
+    def _boxes(self, frame: CameraFrame, threshold: float, limit: int) -> list[Detection]:
+        found = self.detector.detect(frame.rgb, threshold, self.nms_iou, limit,
                                      depth=frame.depth, flip=self.flip)
         return [Detection(box=BBox(*box), score=score) for box, score in found]
 

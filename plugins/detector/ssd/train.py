@@ -326,21 +326,18 @@ def train(options: TrainOptions, log: Any = None) -> dict[str, Any]:
         if config.image_size != options.image_size:
             say(f"resuming at the checkpoint's image size {config.image_size} "
                 f"(not {options.image_size})")
-        if (config.in_channels == 4) != options.depth:
-            say(f"resuming with the checkpoint's input, "
-                f"{'RGB + depth' if config.in_channels == 4 else 'RGB only'}")
     elif options.init:
         start = read_training_checkpoint(options.init, "ssd-objectness", CHECKPOINT_FORMAT,
                                          "--init")
         config = replace(DetectorConfig.from_dict(start["config"]),
                          image_size=options.image_size)
-        if (config.in_channels == 4) != options.depth:
-            say(f"starting from --init's input, "
-                f"{'RGB + depth' if config.in_channels == 4 else 'RGB only'}")
     else:
         config = DetectorConfig(image_size=options.image_size,
                                 in_channels=4 if options.depth else 3)
     with_depth = config.in_channels == 4
+    if with_depth != options.depth:  # a resumed or --init checkpoint keeps its input
+        say(f"{'resuming' if options.resume else 'starting from --init'} with the "
+            f"checkpoint's input, {'RGB + depth' if with_depth else 'RGB only'}")
 
     torch.manual_seed(options.seed)
     model = SSDObjectness(config).to(device)
