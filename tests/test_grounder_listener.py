@@ -218,6 +218,28 @@ def test_training_writes_a_checkpoint_that_resumes(generated_scenes: Path,
     assert grounder.listener.meta["epoch"] == 2
 
 
+def test_a_listener_retrained_at_another_crop_size_reads_crops_of_that_size(
+        generated_scenes: Path, tmp_path: Path) -> None:
+    out = tmp_path / "grounder.pt"
+    state = train(GrounderTrainOptions(data=str(generated_scenes), out=str(out), epochs=1,
+                                       scenes_per_batch=3, sentences_per_scene=8,
+                                       init=str(SHIPPED), crop=48, word_dropout=0.2,
+                                       progress=False), log=open("/dev/null", "w"))  # noqa: SIM115
+    assert state["config"]["crop"] == 48 and state["config"]["word_dropout"] == 0.2
+    grounder = ListenerGrounder({"checkpoint": str(out)})
+    frame, detections, _ = _frame_and_boxes(generated_scenes)
+    grounding = grounder.grounder_ground(sentences=["the red thing"], frame=frame,
+                                         detections=detections)
+    assert len(grounding.object_scores) == len(detections)
+    assert grounder.listener._seen is not None
+    assert tuple(grounder.listener._seen.batch.crops.shape[-2:]) == (48, 48)
+    with pytest.raises(TrainingError, match="--crop must be 8 to 128"):
+        train(GrounderTrainOptions(data=str(generated_scenes), crop=4, progress=False))
+    with pytest.raises(TrainingError, match=r"--word-dropout must be in \[0, 1\)"):
+        train(GrounderTrainOptions(data=str(generated_scenes), word_dropout=1.0,
+                                   progress=False))
+
+
 def test_train_command_refuses_a_folder_without_scenes(tmp_path: Path) -> None:
     (tmp_path / "train").mkdir()
     with pytest.raises(TrainingError, match="no scenes"):

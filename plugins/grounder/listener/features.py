@@ -16,7 +16,7 @@ import torch
 
 from orchestrator.scenario import PALETTE
 
-CROP = 32  # crop side in pixels fed to the CNN
+CROP = 32  # crop side in pixels fed to the CNN, unless the listener's config says otherwise
 CONTEXT = 0.15  # each side of a crop grows by this share of the box: edges and a little ground
 APPEARANCE_DIM = 11 + 5  # palette colour votes, then shape of the raised part
 GEOMETRY_DIM = 14 + APPEARANCE_DIM
@@ -25,10 +25,11 @@ INDICATOR_DIM = 8  # 0/1 pair facts counted over the objects a sentence is about
 POOLED_DIM = 25  # the paper's relational features: pooled differences to all others
 
 
-def crops(rgb: np.ndarray, heights: np.ndarray, boxes: np.ndarray) -> torch.Tensor:
-    """(N, 4, CROP, CROP) float: RGB in [0, 1] and height, around each [x, y, w, h] box."""
+def crops(rgb: np.ndarray, heights: np.ndarray, boxes: np.ndarray,
+          side: int = CROP) -> torch.Tensor:
+    """(N, 4, side, side) float: RGB in [0, 1] and height, around each [x, y, w, h] box."""
     height, width = rgb.shape[:2]
-    out = np.zeros((len(boxes), 4, CROP, CROP), np.float32)
+    out = np.zeros((len(boxes), 4, side, side), np.float32)
     for i, (x, y, w, h) in enumerate(boxes):
         pad_x, pad_y = CONTEXT * w + 1, CONTEXT * h + 1
         x0, y0 = max(0, int(x - pad_x)), max(0, int(y - pad_y))
@@ -37,9 +38,9 @@ def crops(rgb: np.ndarray, heights: np.ndarray, boxes: np.ndarray) -> torch.Tens
         if x1 - x0 < 2 or y1 - y0 < 2:
             continue
         patch = rgb[y0:y1, x0:x1]
-        mode = cv2.INTER_AREA if min(patch.shape[:2]) > CROP else cv2.INTER_LINEAR
-        out[i, :3] = cv2.resize(patch, (CROP, CROP), interpolation=mode).transpose(2, 0, 1) / 255.0
-        out[i, 3] = cv2.resize(heights[y0:y1, x0:x1], (CROP, CROP), interpolation=mode)
+        mode = cv2.INTER_AREA if min(patch.shape[:2]) > side else cv2.INTER_LINEAR
+        out[i, :3] = cv2.resize(patch, (side, side), interpolation=mode).transpose(2, 0, 1) / 255.0
+        out[i, 3] = cv2.resize(heights[y0:y1, x0:x1], (side, side), interpolation=mode)
     return torch.from_numpy(out)
 
 
@@ -47,7 +48,7 @@ def crops(rgb: np.ndarray, heights: np.ndarray, boxes: np.ndarray) -> torch.Tens
 class SceneFeatures:
     """Per-candidate features of one picture (N candidates)."""
 
-    crops: torch.Tensor  # (N, 4, CROP, CROP)
+    crops: torch.Tensor  # (N, 4, side, side)
     geometry: torch.Tensor  # (N, GEOMETRY_DIM)
     pooled: torch.Tensor  # (N, POOLED_DIM)
     pairs: torch.Tensor  # (N, N, PAIR_DIM): about object j as seen from object i
@@ -145,8 +146,10 @@ def _box_heights(heights: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     return out
 
 
-def scene_features(rgb: np.ndarray, heights: np.ndarray, boxes: np.ndarray) -> SceneFeatures:
-    """Everything the listener reads about candidate `boxes` ([x, y, w, h] px, (N, 4))."""
+def scene_features(rgb: np.ndarray, heights: np.ndarray, boxes: np.ndarray,
+                   crop: int = CROP) -> SceneFeatures:
+    """Everything the listener reads about candidate `boxes` ([x, y, w, h] px, (N, 4)),
+    with crops of `crop` x `crop` pixels."""
     boxes = np.asarray(boxes, np.float32).reshape(-1, 4)
     height, width = rgb.shape[:2]
     n = len(boxes)
@@ -197,7 +200,7 @@ def scene_features(rgb: np.ndarray, heights: np.ndarray, boxes: np.ndarray) -> S
                 pooled[i, 12 * k:12 * k + 12] = np.concatenate([d.mean(0), d.max(0), d.min(0)])
         pooled[i, 24] = (others[i] & (same[i] > 0)).sum() / 10.0
     return SceneFeatures(
-        crops=crops(rgb, heights, boxes),
+        crops=crops(rgb, heights, boxes, crop),
         geometry=torch.from_numpy(geometry),
         pooled=torch.from_numpy(pooled),
         pairs=torch.from_numpy(pairs.astype(np.float32)),

@@ -18,6 +18,7 @@ from plugins.grounder.listener.model import (
     SceneBatch,
     collate,
 )
+from plugins.grounder.listener.sentence import SentenceEncoder, shared_encoder
 from plugins.grounder.listener.text import Vocabulary
 
 SURE_DESTINATION = 0.5  # below this the instruction's own box guess yields to the replies
@@ -40,6 +41,8 @@ class LoadedListener:
     model: Listener
     vocab: Vocabulary
     meta: dict
+    # the pretrained sentence encoder, where the listener was trained with one
+    sentences: SentenceEncoder | None = None
     # The last frame's candidate features and vectors: a clarification grounds the same
     # frame and boxes again with one more sentence, and these are most of the cost.
     _seen: _Seen | None = field(default=None, repr=False)
@@ -51,7 +54,8 @@ class LoadedListener:
         model.load_state_dict(data["model"])
         model.eval()
         meta = {k: data.get(k) for k in ("epoch", "epochs", "history", "options")}
-        return cls(model, Vocabulary(data["vocab"]), meta)
+        encoder = shared_encoder() if model.config.sentence_dim else None
+        return cls(model, Vocabulary(data["vocab"]), meta, encoder)
 
     @torch.no_grad()
     def ground(self, sentences: list[str], rgb: np.ndarray, depth: np.ndarray,
@@ -64,11 +68,13 @@ class LoadedListener:
         seen = self._read(rgb, depth, boxes)
         features, batch = seen.features, seen.batch
         ids, grams = self.vocab.encode(sentences)
-        scores = self.model.scores(batch, ids[None], grams[None], seen.encoded)[0]  # (S, N)
+        vectors = self.sentences.encode(sentences) if self.sentences is not None else None
+        scores = self.model.scores(batch, ids[None], grams[None], seen.encoded,
+                                   vectors[None] if vectors is not None else None)[0]  # (S, N)
         total = scores.sum(0)
         best = int(total.argmax())
         where = features.quadrant[best].repeat(len(sentences))
-        probs = torch.softmax(self.model.destination_logits(ids, grams, where), -1)
+        probs = torch.softmax(self.model.destination_logits(ids, grams, where, vectors), -1)
         # The instruction names the destination; a reply ("the one in the left box") is
         # about the target, so it counts only when the instruction left the box open.
         destination = probs[0]
@@ -84,7 +90,8 @@ class LoadedListener:
         if (seen is not None and seen.rgb is rgb and seen.depth is depth
                 and seen.boxes == boxes):
             return seen
-        features = scene_features(rgb, height_map(depth), np.asarray(boxes, np.float32))
+        features = scene_features(rgb, height_map(depth), np.asarray(boxes, np.float32),
+                                  self.model.config.crop)
         batch = collate([features])
         seen = _Seen(rgb, depth, [list(b) for b in boxes], features, batch,
                      self.model.objects(batch))

@@ -22,6 +22,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from plugins.grounder.listener.features import (
+    CROP,
     GEOMETRY_DIM,
     INDICATOR_DIM,
     PAIR_DIM,
@@ -42,6 +43,10 @@ class ListenerConfig:
     relation_dim: int = 32
     word_dropout: float = 0.1
     geometry_dim: int = GEOMETRY_DIM
+    # width of a pretrained sentence vector read beside the LSTM (sentence.py); 0: none
+    sentence_dim: int = 0
+    # crop side the CNN reads; it pools globally, so a listener can be retrained at another
+    crop: int = CROP
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -60,8 +65,17 @@ class TextEncoder(nn.Module):
         self.attention = nn.Linear(2 * config.hidden, heads)
         self.word_dropout = config.word_dropout
         self.out_dim = 2 * config.hidden
+        self.heads = heads
+        self.sentence: nn.Linear | None = None
+        if config.sentence_dim:
+            # zero at first: a listener extended from a trained one starts as that one
+            self.sentence = nn.Linear(config.sentence_dim, heads * self.out_dim)
+            nn.init.zeros_(self.sentence.weight)
+            nn.init.zeros_(self.sentence.bias)
 
-    def forward(self, ids: torch.Tensor, grams: torch.Tensor) -> torch.Tensor:
+    def forward(self, ids: torch.Tensor, grams: torch.Tensor,
+                vectors: torch.Tensor | None = None) -> torch.Tensor:
+        """`vectors` (S, sentence_dim): the pretrained encoder's, where the config has one."""
         present = ids > 0
         if self.training and self.word_dropout > 0:
             # a dropped word loses its id and its spelling: the sentence must still be read
@@ -81,7 +95,12 @@ class TextEncoder(nn.Module):
                                                      total_length=length)
         weights = self.attention(hidden).masked_fill(~present[..., None], float("-inf"))
         weights = torch.softmax(weights, dim=1)  # over the words, per head
-        return torch.einsum("slh,sld->shd", weights, hidden)
+        pooled = torch.einsum("slh,sld->shd", weights, hidden)
+        if self.sentence is not None:
+            if vectors is None:
+                raise ValueError("this listener reads pretrained sentence vectors; none given")
+            pooled = pooled + self.sentence(vectors).reshape(s, self.heads, self.out_dim)
+        return pooled
 
 
 def _conv(cin: int, cout: int) -> nn.Sequential:
@@ -185,12 +204,15 @@ class Listener(nn.Module):
         return vectors, self.relation(scenes.pairs)
 
     def scores(self, scenes: SceneBatch, ids: torch.Tensor, grams: torch.Tensor,
-               encoded: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
-        """Cosine scores (B, K, N) of K sentences per picture (ids (B, K, L)) for each
-        candidate; padded candidates score -2."""
+               encoded: tuple[torch.Tensor, torch.Tensor] | None = None,
+               sentence_vectors: torch.Tensor | None = None) -> torch.Tensor:
+        """Cosine scores (B, K, N) of K sentences per picture (ids (B, K, L), pretrained
+        `sentence_vectors` (B, K, D) where the config has them) for each candidate;
+        padded candidates score -2."""
         b, k, length = ids.shape
         vectors, relations = encoded if encoded is not None else self.objects(scenes)
-        pooled = self.text(ids.reshape(b * k, length), grams.reshape(b * k, length, -1))
+        flat = sentence_vectors.reshape(b * k, -1) if sentence_vectors is not None else None
+        pooled = self.text(ids.reshape(b * k, length), grams.reshape(b * k, length, -1), flat)
         pooled = pooled.reshape(b, k, 3, -1)
         mask = scenes.mask
         n = mask.shape[1]
@@ -215,9 +237,10 @@ class Listener(nn.Module):
         return cosine.masked_fill(~mask[:, None, :], -2.0)
 
     def destination_logits(self, ids: torch.Tensor, grams: torch.Tensor,
-                           target_quadrant: torch.Tensor) -> torch.Tensor:
+                           target_quadrant: torch.Tensor,
+                           sentence_vectors: torch.Tensor | None = None) -> torch.Tensor:
         """(S, 4) logits over tl tr bl br; the target's own box resolves relative names
         ("the box diagonally opposite", "the other top box")."""
-        pooled = self.destination_text(ids, grams)[:, 0]
+        pooled = self.destination_text(ids, grams, sentence_vectors)[:, 0]
         where = F.one_hot(target_quadrant, 4).float()
         return self.destination(torch.cat([pooled, where], -1))

@@ -61,7 +61,7 @@ from orchestrator.imaging import height_map
 from orchestrator.progress import ProgressBar
 from orchestrator.scenario import PALETTE
 from orchestrator.types import BOX_CODES
-from plugins.grounder.listener.features import scene_features
+from plugins.grounder.listener.features import CROP, scene_features
 from plugins.grounder.listener.model import (
     CHECKPOINT_FORMAT,
     Listener,
@@ -69,6 +69,8 @@ from plugins.grounder.listener.model import (
     SceneBatch,
     collate,
 )
+from plugins.grounder.listener.sentence import DIM as SENTENCE_DIM
+from plugins.grounder.listener.sentence import SentenceTable
 from plugins.grounder.listener.text import Vocabulary
 from training.generate import read_depth, scene_records
 from training.scenes import KINDS
@@ -85,6 +87,7 @@ PROPOSAL_FLIP = False  # one reading: the detector's default, and how the shippe
 # was trained
 PROPOSAL_SHARE = 0.5  # of the pictures of a batch that use detector boxes, with --detector
 PROPOSAL_IOU = 0.5  # a detector box at this IoU with an object stands for it (eval's rule)
+SENTENCE_CACHE = "sentence-vectors.pt"  # under --data: the pretrained encoder's vectors
 KIND_NAMES = tuple(k.name for k in KINDS)
 COLOR_NAMES = tuple(PALETTE)
 
@@ -103,6 +106,13 @@ class GrounderTrainOptions:
     init: str | None = None  # start from this listener's weights (a new run, new vocabulary)
     detector: str | None = None  # also train on this ssd-objectness checkpoint's boxes
     lr: float = 2e-3
+    # read each sentence with the pretrained encoder too (sentence.py); with --init, adds
+    # it to a listener that had none
+    sentence_encoder: bool = False
+    # share of the words the LSTM loses in training (the config's 0.1 when None); with
+    # the sentence encoder, a dropped word is one only the encoder can still read
+    word_dropout: float | None = None
+    crop: int | None = None  # crop side for the CNN (the config's 32 when None)
     weight_decay: float = 1e-4
     min_pixels: int = 30
     progress: bool = True
@@ -323,10 +333,25 @@ class Batch:
     quadrant: torch.Tensor  # (B, K) long: the target's box
     kinds: torch.Tensor  # (B, N) long, -100 on padding
     colors: torch.Tensor  # (B, N, C) 0/1, -1 where unknown or padding
+    vectors: torch.Tensor | None = None  # (B, K, D) pretrained sentence vectors, if read
+    answer_vectors: torch.Tensor | None = None  # (B, A, D)
+
+
+SentenceVectors = Callable[[list[str]], torch.Tensor]  # texts -> (S, D); '' -> zeros
+
+
+def _vector_grid(table: SentenceVectors | None, texts: list[list[str]]
+                 ) -> torch.Tensor | None:
+    if table is None:
+        return None
+    k = max(len(t) for t in texts)
+    flat = [t for row in texts for t in row + [""] * (k - len(row))]
+    return table(flat).reshape(len(texts), k, -1)
 
 
 def make_batch(scenes: list[Scene], vocab: Vocabulary, per_scene: int,
-               rng: np.random.Generator, jitter: bool) -> Batch:
+               rng: np.random.Generator, jitter: bool,
+               table: SentenceVectors | None = None, crop: int = CROP) -> Batch:
     """Sentences of `scenes` against their candidates: ground truth (jittered when
     `jitter`), or for PROPOSAL_SHARE of the scenes with proposals, the detector's boxes."""
     features, chosen, sets = [], [], []
@@ -337,19 +362,21 @@ def make_batch(scenes: list[Scene], vocab: Vocabulary, per_scene: int,
             found = ground_truth_candidates(scene, rng if jitter else None)
         sets.append(found)
         features.append(scene_features(scene.rgb, scene.heights.astype(np.float32),
-                                       found.boxes))
+                                       found.boxes, crop))
         picks = rng.choice(len(scene.sentences), min(per_scene, len(scene.sentences)),
                            replace=False)
         chosen.append([scene.sentences[i] for i in picks])
     batch = collate(features)
     b, n = batch.mask.shape
     k = max(len(c) for c in chosen)
-    ids, grams = _encode_grid(vocab, [[s.text for s in c] for c in chosen])
+    texts = [[s.text for s in c] for c in chosen]
+    ids, grams = _encode_grid(vocab, texts)
     # only sentences with answers get one (a quarter of them): no LSTM time on padding
     answered = [[j for j, s in enumerate(c) if s.answers] or [0] for c in chosen]
     replies = [[(c[j].answers[int(rng.integers(len(c[j].answers)))] if c[j].answers else "")
                 for j in rows] for c, rows in zip(chosen, answered, strict=True)]
     answer_ids, answer_grams = _encode_grid(vocab, replies)
+    vectors, answer_vectors = _vector_grid(table, texts), _vector_grid(table, replies)
     width = answer_ids.shape[1]
     answer_of = torch.tensor([rows + [0] * (width - len(rows)) for rows in answered])
     answer_valid = torch.tensor([[bool(r) for r in row + [""] * (width - len(row))]
@@ -376,7 +403,8 @@ def make_batch(scenes: list[Scene], vocab: Vocabulary, per_scene: int,
         kinds[i, on] = torch.from_numpy(scene.kinds[found.owner[on]])
         colors[i, on] = torch.from_numpy(scene.colors[found.owner[on]])
     return Batch(batch, ids, grams, answer_ids, answer_grams, answer_of, answer_valid, valid,
-                 target, destination, fits, neutral, quadrant, kinds, colors)
+                 target, destination, fits, neutral, quadrant, kinds, colors, vectors,
+                 answer_vectors)
 
 
 class AttributeHeads(nn.Module):
@@ -412,7 +440,8 @@ def batch_loss(model: Listener, batch: Batch, hardest: float = HARDEST_WEIGHT,
                attributes: AttributeHeads | None = None,
                ) -> tuple[torch.Tensor, dict[str, float]]:
     encoded = model.objects(batch.scenes)
-    scores = model.scores(batch.scenes, batch.ids, batch.grams, encoded)  # (B, K, N)
+    scores = model.scores(batch.scenes, batch.ids, batch.grams, encoded,
+                          batch.vectors)  # (B, K, N)
     mask = batch.scenes.mask
     positive = scores.gather(2, batch.target[..., None])[..., 0]  # (B, K)
     valid = batch.valid
@@ -426,7 +455,8 @@ def batch_loss(model: Listener, batch: Batch, hardest: float = HARDEST_WEIGHT,
     wrong_sentence = (valid[:, :, None] & valid[:, None, :] & ~fits_target).transpose(1, 2)
     loss_sentence = _hinge(positive, at_target.transpose(1, 2), wrong_sentence, hardest)
     # (c) a sentence and its clarifying answer together single the target out
-    replies = model.scores(batch.scenes, batch.answer_ids, batch.answer_grams, encoded)
+    replies = model.scores(batch.scenes, batch.answer_ids, batch.answer_grams, encoded,
+                           batch.answer_vectors)
     n = scores.shape[2]
     index = batch.answer_of[..., None].expand(-1, -1, n)
     summed = scores.gather(1, index) + replies  # (B, A, N)
@@ -441,9 +471,10 @@ def batch_loss(model: Listener, batch: Batch, hardest: float = HARDEST_WEIGHT,
     # sentences of each picture (an easier task than the target; it needs fewer examples)
     d = max(1, min(k, DESTINATION_SENTENCES))
     b, length = batch.ids.shape[0], batch.ids.shape[2]
-    logits = model.destination_logits(batch.ids[:, :d].reshape(b * d, length),
-                                      batch.grams[:, :d].reshape(b * d, length, -1),
-                                      batch.quadrant[:, :d].reshape(-1))
+    logits = model.destination_logits(
+        batch.ids[:, :d].reshape(b * d, length), batch.grams[:, :d].reshape(b * d, length, -1),
+        batch.quadrant[:, :d].reshape(-1),
+        batch.vectors[:, :d].reshape(b * d, -1) if batch.vectors is not None else None)
     ce = F.cross_entropy(logits, batch.destination[:, :d].reshape(-1), reduction="none")
     picked = valid[:, :d].reshape(-1)
     loss_destination = (ce * picked).sum() / picked.sum().clamp(min=1)
@@ -463,7 +494,8 @@ def batch_loss(model: Listener, batch: Batch, hardest: float = HARDEST_WEIGHT,
 
 
 @torch.no_grad()
-def score_split(model: Listener, vocab: Vocabulary, scenes: list[Scene]) -> list[dict[str, Any]]:
+def score_split(model: Listener, vocab: Vocabulary, scenes: list[Scene],
+                table: SentenceVectors | None = None) -> list[dict[str, Any]]:
     """Per sentence, on ground-truth boxes: its scores, its first answer's scores (or
     None), the target, whether it was written ambiguous, and the destination guess."""
     was_training = model.training
@@ -471,17 +503,23 @@ def score_split(model: Listener, vocab: Vocabulary, scenes: list[Scene]) -> list
     rows = []
     for scene in scenes:
         batch = collate([scene_features(scene.rgb, scene.heights.astype(np.float32),
-                                        scene.boxes)])
+                                        scene.boxes, model.config.crop)])
         encoded = model.objects(batch)
-        ids, grams = vocab.encode([s.text for s in scene.sentences])
-        scores = model.scores(batch, ids[None], grams[None], encoded)[0]
+        texts = [s.text for s in scene.sentences]
+        ids, grams = vocab.encode(texts)
+        vectors = table(texts) if table is not None else None
+        scores = model.scores(batch, ids[None], grams[None], encoded,
+                              vectors[None] if vectors is not None else None)[0]
         best = scores.argmax(-1)
-        logits = model.destination_logits(ids, grams, scene_quadrants(scene)[best])
+        logits = model.destination_logits(ids, grams, scene_quadrants(scene)[best], vectors)
         answered = [j for j, s in enumerate(scene.sentences) if s.answers]
         replies = {}
         if answered:
-            a_ids, a_grams = vocab.encode([scene.sentences[j].answers[0] for j in answered])
-            reply_scores = model.scores(batch, a_ids[None], a_grams[None], encoded)[0]
+            a_texts = [scene.sentences[j].answers[0] for j in answered]
+            a_ids, a_grams = vocab.encode(a_texts)
+            a_vectors = table(a_texts)[None] if table is not None else None
+            reply_scores = model.scores(batch, a_ids[None], a_grams[None], encoded,
+                                        a_vectors)[0]
             replies = dict(zip(answered, reply_scores, strict=True))
         for j, s in enumerate(scene.sentences):
             rows.append({"scores": scores[j], "reply": replies.get(j), "target": s.target,
@@ -522,9 +560,9 @@ def summarize_margin(rows: list[dict[str, Any]], margin: float) -> dict[str, flo
 
 
 def evaluate(model: Listener, vocab: Vocabulary, scenes: list[Scene],
-             margin: float = MARGIN) -> dict[str, float]:
+             margin: float = MARGIN, table: SentenceVectors | None = None) -> dict[str, float]:
     """The per-epoch validation figures (ground-truth boxes, the given margin)."""
-    figures = summarize_margin(score_split(model, vocab, scenes), margin)
+    figures = summarize_margin(score_split(model, vocab, scenes, table), margin)
     keep = ("top1", "top1_unique", "destination", "ambiguous", "clarified")
     return {k: figures[k] for k in keep}
 
@@ -566,6 +604,10 @@ def _validate(options: GrounderTrainOptions) -> None:
     if options.epochs < 1 or options.scenes_per_batch < 1 or options.sentences_per_scene < 1:
         raise TrainingError("--epochs, --scenes-per-batch and --sentences-per-scene must be "
                             "at least 1")
+    if options.word_dropout is not None and not 0.0 <= options.word_dropout < 1.0:
+        raise TrainingError(f"--word-dropout must be in [0, 1), not {options.word_dropout}")
+    if options.crop is not None and not 8 <= options.crop <= 128:
+        raise TrainingError(f"--crop must be 8 to 128 pixels, not {options.crop}")
     if not (Path(options.data) / "train").is_dir():
         raise TrainingError(f"{options.data}/train: no such folder; make training data with "
                             f"`saypick data generate --out {options.data} --split train`")
@@ -598,8 +640,20 @@ def train(options: GrounderTrainOptions, log: Any = None) -> dict[str, Any]:
             start = read_training_checkpoint(options.init, "listener", CHECKPOINT_FORMAT,
                                              "--init")
             config = ListenerConfig(**{**start["config"], "vocab_size": len(vocab)})
+            if options.sentence_encoder:
+                config.sentence_dim = SENTENCE_DIM
         else:
-            config = ListenerConfig(vocab_size=len(vocab))
+            config = ListenerConfig(vocab_size=len(vocab), sentence_dim=SENTENCE_DIM
+                                    if options.sentence_encoder else 0)
+        if options.word_dropout is not None:
+            config.word_dropout = options.word_dropout
+        if options.crop is not None:
+            config.crop = options.crop
+    table: SentenceTable | None = None
+    if config.sentence_dim:
+        every = [t for part in (scenes, val) for sc in part for s in sc.sentences
+                 for t in [s.text, *s.answers]]
+        table = SentenceTable(every, Path(options.data) / SENTENCE_CACHE, options.progress)
     torch.manual_seed(options.seed)
     model = Listener(config).to(device)
     heads = AttributeHeads(config.joint_dim).to(device)
@@ -645,7 +699,8 @@ def train(options: GrounderTrainOptions, log: Any = None) -> dict[str, Any]:
                 group["lr"] = lr
             picked = [scenes[i] for i in order[step * options.scenes_per_batch:
                                                 (step + 1) * options.scenes_per_batch]]
-            batch = make_batch(picked, vocab, options.sentences_per_scene, rng, jitter=True)
+            batch = make_batch(picked, vocab, options.sentences_per_scene, rng, jitter=True,
+                               table=table, crop=config.crop)
             # from trained weights there is no collapse to fear: the hardest pair at once
             ramp = 1.0 if options.init else \
                 min(1.0, global_step / (HARDEST_RAMP * steps_per_epoch))
@@ -658,7 +713,7 @@ def train(options: GrounderTrainOptions, log: Any = None) -> dict[str, Any]:
                 sums[key] = sums.get(key, 0.0) + value
             bar.update(step + 1, loss=sums["loss"] / (step + 1))
         bar.finish()
-        figures = evaluate(model, vocab, val) if val else {}
+        figures = evaluate(model, vocab, val, table=table) if val else {}
         entry = {"epoch": epoch + 1, **{k: v / steps_per_epoch for k, v in sums.items()},
                  **{f"val_{k}": v for k, v in figures.items()},
                  "seconds": time.perf_counter() - t0}

@@ -1,0 +1,39 @@
+"""bench/restyle.py: the rewritten scenario files load, keep their scenes and ground truth,
+and say the same things in words the instruction generator never uses."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+from orchestrator.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+DEMO = ROOT / "examples" / "scenarios" / "demo.yaml"
+
+
+def test_restyled_files_keep_the_scene_and_reword_colours_and_nouns(tmp_path: Path) -> None:
+    done = subprocess.run([sys.executable, str(ROOT / "bench" / "restyle.py"), str(DEMO),
+                           "--out", str(tmp_path)], capture_output=True, text=True, check=True)
+    assert "1 files" in done.stdout
+    before, after = load_scenario(DEMO), load_scenario(tmp_path / DEMO.name)
+    assert after.objects == before.objects
+    assert [(i.target, i.destination) for i in after.instructions] == \
+        [(i.target, i.destination) for i in before.instructions]
+    assert any(a.text != b.text for a, b in zip(after.instructions, before.instructions,
+                                                 strict=True))
+    sys.path.insert(0, str(ROOT / "bench"))
+    from restyle import restyle
+
+    assert restyle("Can you put the red mug in the gray bin?") == \
+        "Can you put the crimson tumbler in the slate bin?"  # destinations keep their words
+
+
+def test_a_broken_file_is_named_and_nothing_is_written(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("format: 1\nname: bad\nobjects: []\ninstructions: []\ncolour: red\n")
+    done = subprocess.run([sys.executable, str(ROOT / "bench" / "restyle.py"), str(bad),
+                           "--out", str(tmp_path / "out")], capture_output=True, text=True)
+    assert done.returncode == 2 and "bad.yaml" in done.stderr
+    assert not list((tmp_path / "out").glob("*.yaml"))
