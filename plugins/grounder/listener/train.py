@@ -292,10 +292,15 @@ def detector_candidates(scene: Scene, proposals: np.ndarray) -> Candidates:
     return Candidates(boxes, primary, np.concatenate([owner, missed]).astype(np.int64))
 
 
+def _flat_grid(texts: list[list[str]]) -> tuple[int, list[str]]:
+    """B lists of up to K sentences -> K and the B * K sentences, '' where a row is short."""
+    k = max(len(t) for t in texts)
+    return k, [t for row in texts for t in row + [""] * (k - len(row))]
+
+
 def _encode_grid(vocab: Vocabulary, texts: list[list[str]]) -> tuple[torch.Tensor, torch.Tensor]:
     """Sentences per picture (B lists of K, '' for none) -> ids (B, K, L), grams."""
-    b, k = len(texts), max(len(t) for t in texts)
-    flat = [t for row in texts for t in row + [""] * (k - len(row))]
+    b, (k, flat) = len(texts), _flat_grid(texts)
     ids, grams = vocab.encode([t or "<pad>" for t in flat])
     empty = torch.tensor([not t for t in flat])
     ids[empty], grams[empty] = 0, 0
@@ -344,8 +349,7 @@ def _vector_grid(table: SentenceVectors | None, texts: list[list[str]]
                  ) -> torch.Tensor | None:
     if table is None:
         return None
-    k = max(len(t) for t in texts)
-    flat = [t for row in texts for t in row + [""] * (k - len(row))]
+    k, flat = _flat_grid(texts)
     return table(flat).reshape(len(texts), k, -1)
 
 
