@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from orchestrator.errors import SaypickError  # noqa: E402
-from orchestrator.scenario import load_scenario  # noqa: E402
+from orchestrator.evaluation import load_scenarios, scenario_files  # noqa: E402
 
 SYNONYMS = {
     # colours
@@ -52,17 +52,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("scenarios", nargs="+", help="scenario files or folders of them")
     parser.add_argument("--out", required=True, help="folder for the rewritten files")
     args = parser.parse_args(argv)
-    files = [f for p in map(Path, args.scenarios)
-             for f in (sorted(p.glob("*.yaml")) if p.is_dir() else [p])]
+    try:
+        files = scenario_files(args.scenarios)
+        load_scenarios(files)  # every file valid before any is rewritten
+    except SaypickError as exc:
+        print(f"restyle: {exc}", file=sys.stderr)
+        return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     changed = total = 0
     for path in files:
-        try:
-            load_scenario(path)  # a broken file is named, not rewritten
-        except SaypickError as exc:
-            print(f"restyle: {exc}", file=sys.stderr)
-            return 2
         data = yaml.safe_load(path.read_text())
         for instruction in data.get("instructions", []):
             new = restyle(instruction["text"])

@@ -33,7 +33,9 @@ def test_restyled_files_keep_the_scene_and_reword_colours_and_nouns(tmp_path: Pa
 def test_a_broken_file_is_named_and_nothing_is_written(tmp_path: Path) -> None:
     bad = tmp_path / "bad.yaml"
     bad.write_text("format: 1\nname: bad\nobjects: []\ninstructions: []\ncolour: red\n")
-    done = subprocess.run([sys.executable, str(ROOT / "bench" / "restyle.py"), str(bad),
-                           "--out", str(tmp_path / "out")], capture_output=True, text=True)
+    # a good file named first is not written either: all are checked before any
+    done = subprocess.run([sys.executable, str(ROOT / "bench" / "restyle.py"), str(DEMO),
+                           str(bad), "--out", str(tmp_path / "out")], capture_output=True,
+                          text=True)
     assert done.returncode == 2 and "bad.yaml" in done.stderr
-    assert not list((tmp_path / "out").glob("*.yaml"))
+    assert not (tmp_path / "out").exists()
