@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 import torch
 
+from orchestrator.app import build_plugins
 from orchestrator.checkpoints import resume_path
+from orchestrator.config import load_config
 from orchestrator.types import BBox, CameraFrame, Detection
 from plugins.grounder.listener import ListenerGrounder
 from plugins.grounder.listener.model import Listener, ListenerConfig
@@ -215,7 +217,7 @@ def test_training_writes_a_checkpoint_that_resumes(generated_scenes: Path,
     assert state["optimizer"] is None  # kept beside the checkpoint, never in it: small files
     assert not resume_path(out).exists()  # ... and gone after the last planned epoch
     grounder = ListenerGrounder({"checkpoint": str(out)})
-    assert grounder.listener.meta["epoch"] == 2
+    assert grounder.listener.members[0].meta["epoch"] == 2
 
 
 def test_a_listener_retrained_at_another_crop_size_reads_crops_of_that_size(
@@ -231,8 +233,8 @@ def test_a_listener_retrained_at_another_crop_size_reads_crops_of_that_size(
     grounding = grounder.grounder_ground(sentences=["the red thing"], frame=frame,
                                          detections=detections)
     assert len(grounding.object_scores) == len(detections)
-    assert grounder.listener._seen is not None
-    assert tuple(grounder.listener._seen.batch.crops.shape[-2:]) == (48, 48)
+    assert grounder.listener.members[0]._seen is not None
+    assert tuple(grounder.listener.members[0]._seen.batch.crops.shape[-2:]) == (48, 48)
     with pytest.raises(TrainingError, match="--crop must be 8 to 128"):
         train(GrounderTrainOptions(data=str(generated_scenes), crop=4, progress=False))
     with pytest.raises(TrainingError, match=r"--word-dropout must be in \[0, 1\)"):
@@ -324,3 +326,27 @@ def test_grounding_the_same_frame_again_gives_what_a_fresh_frame_gives(
     alone = ListenerGrounder({"checkpoint": str(SHIPPED)}).grounder_ground(
         sentences=sentences, frame=copied, detections=detections[:-1])
     assert np.allclose(fewer.object_scores, alone.object_scores, atol=1e-6)
+
+
+def test_listeners_given_as_a_list_score_as_the_mean_of_each_alone(
+        generated_scenes: Path, tmp_path: Path) -> None:
+    frame, detections, _ = _frame_and_boxes(generated_scenes)
+    sentences = ["the small blue one", "the one at the back"]
+    config = load_config(ROOT / "config" / "ensemble.yaml")
+    paths = config.plugins["grounder"].options["checkpoint"]
+    assert len(paths) == 3
+    each = [ListenerGrounder({"checkpoint": path}).grounder_ground(
+        sentences=sentences, frame=frame, detections=detections) for path in paths]
+    assert each[0].object_scores != each[1].object_scores  # several listeners, not one again
+    # as the config selects them: one reading of the frame shared by all three
+    ensemble = build_plugins(config, kinds=("grounder",)).grounder
+    together = ensemble.grounder_ground(sentences=sentences, frame=frame, detections=detections)
+    assert np.allclose(together.object_scores,
+                       np.mean([g.object_scores for g in each], axis=0), atol=1e-6)
+    for code in ("tl", "tr", "bl", "br"):
+        assert together.destination_scores[code] == pytest.approx(
+            np.mean([g.destination_scores[code] for g in each]), abs=1e-6)
+    with pytest.raises(ValueError, match="not an empty list"):
+        ListenerGrounder({"checkpoint": []})
+    with pytest.raises(ValueError, match=f"no checkpoint at {tmp_path / 'gone.pt'}"):
+        ListenerGrounder({"checkpoint": [str(SHIPPED), str(tmp_path / "gone.pt")]})

@@ -18,7 +18,7 @@ def test_the_default_configuration_uses_the_shipped_models() -> None:
     config = load_config()
     assert config.plugins["detector"].name == "ssd-objectness"
     assert config.plugins["grounder"].name == "listener"
-    for name in ("detector.pt", "grounder.pt"):
+    for name in ("detector.pt", "grounder.pt", "grounder-b.pt", "grounder-c.pt"):
         model = ROOT / "models" / name
         assert model.is_file() and model.stat().st_size < 20 * 1024 * 1024
 

@@ -8,8 +8,12 @@ classifier's probabilities for the four boxes, given the sentence and the box th
 target candidate is in: the instruction's own, or, when it leaves the box open (no box
 above 0.5), the product over all sentences. Options:
 
-* `checkpoint` — the trained weights (default `models/grounder.pt`); a relative path is
-  looked up from the working directory, then from the project root.
+* `checkpoint` — the trained weights: a path, or a list of paths whose listeners are
+  read as one (the mean of their scores); relative paths are looked up from the working
+  directory, then from the project root. Default `models/grounder.pt`;
+  `config/ensemble.yaml` reads the three shipped listeners as one: a few points better
+  on every split, for three times the grounding time, which takes the decision past its
+  100 ms budget on a 2-core CPU (docs/grounder.md), hence not the default.
 
 Train with `saypick train grounder` (docs/grounder.md). torch is imported only when the
 plugin is constructed, so listing plugins stays fast.
@@ -36,16 +40,26 @@ class ListenerGrounder:
         options = dict(options or {})
         owner = "listener grounder"
         reject_unknown(owner, options, OPTION_DEFAULTS)
-        self.checkpoint = file_option(owner, options, OPTION_DEFAULTS, "checkpoint")
-        if not self.checkpoint.is_file():
-            raise ValueError(f"{owner}: no checkpoint at {self.checkpoint}; train one with "
-                             f"`{TRAIN_HINT}`, or set the 'checkpoint' option")
-        from plugins.grounder.listener.inference import LoadedListener
+        given = options.get("checkpoint", OPTION_DEFAULTS["checkpoint"])
+        listed = given if isinstance(given, list) else [given]
+        if not listed:
+            raise ValueError(f"{owner}: 'checkpoint' must be a file path or a list of them, "
+                             f"not an empty list")
+        self.checkpoints = [file_option(owner, {"checkpoint": item}, OPTION_DEFAULTS,
+                                        "checkpoint") for item in listed]
+        for path in self.checkpoints:
+            if not path.is_file():
+                raise ValueError(f"{owner}: no checkpoint at {path}; train one with "
+                                 f"`{TRAIN_HINT}`, or set the 'checkpoint' option")
+        from plugins.grounder.listener.inference import ListenerEnsemble, LoadedListener
 
-        try:
-            self.listener = LoadedListener.from_checkpoint(self.checkpoint)
-        except (OSError, RuntimeError, KeyError, ValueError) as exc:
-            raise ValueError(f"{owner}: cannot load {self.checkpoint}: {exc}") from exc
+        members = []
+        for path in self.checkpoints:
+            try:
+                members.append(LoadedListener.from_checkpoint(path))
+            except (OSError, RuntimeError, KeyError, ValueError) as exc:
+                raise ValueError(f"{owner}: cannot load {path}: {exc}") from exc
+        self.listener = ListenerEnsemble(members)
 
     @hookimpl
     def grounder_ground(self, sentences: list[str], frame: CameraFrame,

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +10,7 @@ import torch
 
 from orchestrator.checkpoints import read_checkpoint
 from orchestrator.imaging import height_map
-from plugins.grounder.listener.features import SceneFeatures, scene_features
+from plugins.grounder.listener.features import SceneFeatures, crops, scene_features
 from plugins.grounder.listener.model import (
     CHECKPOINT_FORMAT,
     Listener,
@@ -36,6 +36,33 @@ class _Seen:
     encoded: tuple[torch.Tensor, torch.Tensor]
 
 
+class FrameReading:
+    """What every listener reads alike of one frame and its boxes: the height map and the
+    candidates' features, with crops made once per crop side asked for."""
+
+    def __init__(self, rgb: np.ndarray, depth: np.ndarray, boxes: list[list[float]]) -> None:
+        self.rgb, self.depth = rgb, depth
+        self.boxes = np.asarray(boxes, np.float32)
+        self._heights: np.ndarray | None = None
+        self._by_crop: dict[int, SceneFeatures] = {}
+
+    @property
+    def heights(self) -> np.ndarray:
+        if self._heights is None:  # made when first needed: a listener that kept this
+            self._heights = height_map(self.depth)  # frame's reading needs none of it
+        return self._heights
+
+    def features(self, crop: int) -> SceneFeatures:
+        if crop not in self._by_crop:
+            if not self._by_crop:
+                self._by_crop[crop] = scene_features(self.rgb, self.heights, self.boxes, crop)
+            else:  # everything but the crops is the same at any crop side
+                first = next(iter(self._by_crop.values()))
+                self._by_crop[crop] = replace(first, crops=crops(self.rgb, self.heights,
+                                                                 self.boxes, crop))
+        return self._by_crop[crop]
+
+
 @dataclass
 class LoadedListener:
     model: Listener
@@ -53,19 +80,22 @@ class LoadedListener:
         model = Listener(ListenerConfig(**data["config"]))
         model.load_state_dict(data["model"])
         model.eval()
+        model.cnn.channels_last()
         meta = {k: data.get(k) for k in ("epoch", "epochs", "history", "options")}
         encoder = shared_encoder() if model.config.sentence_dim else None
         return cls(model, Vocabulary(data["vocab"]), meta, encoder)
 
     @torch.no_grad()
     def ground(self, sentences: list[str], rgb: np.ndarray, depth: np.ndarray,
-               boxes: list[list[float]]) -> tuple[list[float], list[float]]:
-        """Summed cosine scores per box, and destination probabilities (tl tr bl br)."""
+               boxes: list[list[float]], read: FrameReading | None = None
+               ) -> tuple[list[float], list[float]]:
+        """Summed cosine scores per box, and destination probabilities (tl tr bl br).
+        `read`: the frame's features as another listener read them, to share."""
         if not sentences:
             raise ValueError("listener: no sentence to ground")
         if not boxes:
             return [], [0.25] * 4
-        seen = self._read(rgb, depth, boxes)
+        seen = self._read(rgb, depth, boxes, read)
         features, batch = seen.features, seen.batch
         ids, grams = self.vocab.encode(sentences)
         vectors = self.sentences.encode(sentences) if self.sentences is not None else None
@@ -82,7 +112,8 @@ class LoadedListener:
             destination = torch.softmax(torch.log(probs.clamp(min=1e-6)).sum(0), -1)
         return [float(s) for s in total], [float(p) for p in destination]
 
-    def _read(self, rgb: np.ndarray, depth: np.ndarray, boxes: list[list[float]]) -> _Seen:
+    def _read(self, rgb: np.ndarray, depth: np.ndarray, boxes: list[list[float]],
+              read: FrameReading | None = None) -> _Seen:
         """The candidates' features and vectors, reused when the same frame arrays (the
         very objects, not equal copies: a frame is never changed once taken) come back
         with the same boxes."""
@@ -90,10 +121,30 @@ class LoadedListener:
         if (seen is not None and seen.rgb is rgb and seen.depth is depth
                 and seen.boxes == boxes):
             return seen
-        features = scene_features(rgb, height_map(depth), np.asarray(boxes, np.float32),
-                                  self.model.config.crop)
+        features = (read or FrameReading(rgb, depth, boxes)).features(self.model.config.crop)
         batch = collate([features])
         seen = _Seen(rgb, depth, [list(b) for b in boxes], features, batch,
                      self.model.objects(batch))
         self._seen = seen
         return seen
+
+
+@dataclass
+class ListenerEnsemble:
+    """Several listeners read as one: the mean of their target scores (each the sum over
+    the sentences, so still a cosine scale) and of their destination probabilities.
+    Listeners trained apart make different mistakes, and the mean makes fewer."""
+
+    members: list[LoadedListener]
+
+    def ground(self, sentences: list[str], rgb: np.ndarray, depth: np.ndarray,
+               boxes: list[list[float]]) -> tuple[list[float], list[float]]:
+        """As LoadedListener.ground, averaged over the members."""
+        read = FrameReading(rgb, depth, boxes) if boxes else None
+        readings = [member.ground(sentences, rgb, depth, boxes, read)
+                    for member in self.members]
+        if len(readings) == 1:
+            return readings[0]
+        objects = np.mean([r[0] for r in readings], axis=0) if boxes else np.zeros(0)
+        destinations = np.mean([r[1] for r in readings], axis=0)
+        return [float(v) for v in objects], [float(v) for v in destinations]

@@ -119,8 +119,18 @@ class CropCNN(nn.Module):
             _conv(32, 64), nn.MaxPool2d(2),
             _conv(64, out),
         )
+        self.last = False  # channels-last input (channels_last())
+
+    def channels_last(self) -> CropCNN:
+        """Run on channels-last tensors: for the few crops of one frame on a CPU, the
+        convolutions and pooling take about a quarter less time (same results)."""
+        self.to(memory_format=torch.channels_last)
+        self.last = True
+        return self
 
     def forward(self, crops: torch.Tensor) -> torch.Tensor:
+        if self.last:
+            crops = crops.contiguous(memory_format=torch.channels_last)
         x = self.layers(crops)
         return x.mean((2, 3)) + x.amax((2, 3))
 

@@ -1,0 +1,35 @@
+# The default configuration with three listeners read as one (their mean score): a few
+# points better at every figure of the evaluation than the default's one listener, for
+# three times its grounding time, which takes the decision past the 100 ms budget on a
+# 2-core CPU (docs/grounder.md). Everything else as config/default.yaml.
+robot_id: sim-1
+
+plugins:
+  asr: text
+  detector: ssd-objectness   # models/detector.pt (docs/detector.md)
+  grounder:
+    name: listener
+    options:
+      checkpoint: [models/grounder.pt, models/grounder-b.pt, models/grounder-c.pt]
+  planner: ompl
+  robot: pybullet
+  feedback: console
+
+dialogue:
+  max_clarifications: 2   # ask at most this often before giving up on an instruction
+  object_margin: 0.05     # candidates within this of the best target score are "ambiguous"
+                          # (half the listener's training margin: bench/ambiguity_margin.py)
+  box_margin: 0.1         # likewise for destination boxes
+
+task:
+  pick_retries: 1               # re-tries after a failed pressure check
+  pressure_threshold_kpa: -30.0 # a held object reads below this (vacuum is negative)
+  seal_timeout_s: 1.0           # how long the cup may take to seal
+  release_wait_s: 0.5
+
+bus:
+  enabled: true
+  mode: peer
+  listen: ["tcp/127.0.0.1:7557"]   # loopback only
+  connect: []
+  multicast_scouting: false        # multicast fails in containers and CI
