@@ -109,7 +109,7 @@ def _conv(cin: int, cout: int) -> nn.Sequential:
 
 
 class CropCNN(nn.Module):
-    """(M, 4, 32, 32) crops -> (M, out) vectors."""
+    """(M, 4, side, side) crops -> (M, out) vectors (global pooling: any side)."""
 
     def __init__(self, out: int) -> None:
         super().__init__()
