@@ -188,6 +188,11 @@ def build_parser() -> argparse.ArgumentParser:
                     "checkpoint's, or 0.1)")
     gr.add_argument("--crop", type=int, metavar="PX",
                     help="side of the crops the CNN reads (default: the checkpoint's, or 32)")
+    gr.add_argument("--teacher", action="append", default=[], metavar="CHECKPOINT",
+                    help="also learn to give the mean scores of these listeners (repeat the "
+                    "option for each; e.g. the three of config/ensemble.yaml)")
+    gr.add_argument("--distill-weight", type=float, default=1.0, metavar="W",
+                    help="weight of the teachers' rankings beside the hinges (default 1)")
     gr.set_defaults(func=cmd_train_grounder)
     return parser
 
@@ -507,7 +512,7 @@ def cmd_train_grounder(args: argparse.Namespace) -> int:
         max_scenes=args.max_scenes, seed=args.seed, resume=args.resume, init=args.init,
         detector=args.detector, max_minutes=args.max_minutes, lr=args.lr,
         sentence_encoder=args.sentence_encoder, word_dropout=args.word_dropout, crop=args.crop,
-        progress=not args.quiet))
+        teachers=args.teacher, distill_weight=args.distill_weight, progress=not args.quiet))
     print(f"saypick: {args.out}: {result['epoch']} epochs trained")
     return EXIT_OK
 

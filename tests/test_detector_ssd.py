@@ -21,7 +21,14 @@ from orchestrator.errors import PluginError
 from orchestrator.registry import PluginRegistry, Plugins
 from orchestrator.types import CameraFrame, CameraModel, Detection
 from plugins.detector.ssd import SSDObjectnessDetector
-from plugins.detector.ssd.detect import CHECKPOINT_FORMAT, LoadedDetector, depth_tensor
+from plugins.detector.ssd.detect import (
+    CHECKPOINT_FORMAT,
+    LoadedDetector,
+    depth_tensor,
+    image_tensor,
+    network_input,
+    predict,
+)
 from plugins.detector.ssd.metrics import average_precision
 from plugins.detector.ssd.model import (
     DetectorConfig,
@@ -253,6 +260,25 @@ def test_the_ranking_is_the_detections_without_the_score_cut(data_root: Path) ->
     head = [d for d in ranking if d.score >= cut]
     assert 0 < len(found) < len(ranking)
     assert [d.box.as_list() for d in found] == [d.box.as_list() for d in head]
+
+
+def test_the_plugin_reads_a_frame_as_training_measures_it(data_root: Path) -> None:
+    """detect() builds its input standardized and decodes only the boxes above the cut:
+    shortcuts that must not change a box from the plain path training's AP50 takes."""
+    loaded = SSDObjectnessDetector({}).detector  # the shipped model
+    frame = _frame(data_root)
+    side = loaded.config.image_size
+    plain = network_input(image_tensor(frame.rgb, side)[None],
+                          depth_tensor(frame.depth, side)[None])
+    boxes, scores = predict(loaded.model, loaded.anchor_boxes, plain, 0.05, 0.5, 100)[0]
+    found = loaded.detect(frame.rgb, 0.05, 0.5, depth=frame.depth)
+    assert len(found) == len(boxes) > 5
+    height, width = frame.rgb.shape[:2]
+    expected = (boxes * torch.tensor([width, height, width, height])).tolist()
+    for (box, score), (x0, y0, x1, y1), s in zip(found, expected, scores.tolist(),
+                                                 strict=True):
+        assert np.allclose(box, [x0, y0, x1 - x0, y1 - y0], atol=1e-3)
+        assert score == pytest.approx(s, abs=1e-5)
 
 
 def test_a_depth_checkpoint_needs_the_depth(data_root: Path, trained: Path) -> None:

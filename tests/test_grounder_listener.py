@@ -16,6 +16,7 @@ from orchestrator.checkpoints import resume_path
 from orchestrator.config import load_config
 from orchestrator.types import BBox, CameraFrame, Detection
 from plugins.grounder.listener import ListenerGrounder
+from plugins.grounder.listener.distill import Teachers, ranking_loss
 from plugins.grounder.listener.model import Listener, ListenerConfig
 from plugins.grounder.listener.text import Vocabulary, tokenize, word_ngrams
 from plugins.grounder.listener.train import (
@@ -350,3 +351,77 @@ def test_listeners_given_as_a_list_score_as_the_mean_of_each_alone(
         ListenerGrounder({"checkpoint": []})
     with pytest.raises(ValueError, match=f"no checkpoint at {tmp_path / 'gone.pt'}"):
         ListenerGrounder({"checkpoint": [str(SHIPPED), str(tmp_path / "gone.pt")]})
+
+
+# --- a student taught by teachers (distill.py) ----------------------------------------
+
+
+def test_the_teachers_ranking_counts_the_gaps_not_the_level() -> None:
+    scores = torch.tensor([[[0.5, 0.4, -0.2, -2.0]]])
+    mask = torch.tensor([[[True, True, True, False]]])
+    # the margin rule reads gaps: the same gaps at another level are the same ranking
+    assert float(ranking_loss(scores, scores + 0.3, mask)) == pytest.approx(0.0, abs=1e-6)
+    swapped = torch.tensor([[[0.4, 0.5, -0.2, -2.0]]])
+    assert float(ranking_loss(scores, swapped, mask)) > 0.1
+    # one candidate alone has no ranking to learn
+    alone = torch.tensor([[[True, False, False, False]]])
+    assert float(ranking_loss(scores, swapped, alone)) == 0.0
+
+
+def test_teachers_read_a_training_batch_as_the_plugin_reads_the_frame(
+        generated_scenes: Path) -> None:
+    paths = [str(SHIPPED), str(ROOT / "models" / "grounder-b.pt")]  # 32 and 48 px crops
+    teachers = Teachers(paths)
+    scenes = load_split(generated_scenes / "train", progress=False, limit=2)
+    vocab = teachers.members[0].vocab
+    batch = make_batch(scenes, vocab, 6, np.random.default_rng(0), jitter=False)
+    taught = teachers.read(batch)
+    frame, detections, record = _frame_and_boxes(generated_scenes)
+    assert record["name"] == scenes[0].name
+    assert int(batch.scenes.mask[0].sum()) == len(detections)
+    ensemble = ListenerGrounder({"checkpoint": paths})
+    for j, text in enumerate(batch.texts[0]):
+        alone = ensemble.grounder_ground(sentences=[text], frame=frame, detections=detections)
+        n = len(alone.object_scores)
+        # the same boxes (the truth) in the same order; heights kept as float16 in training
+        assert np.allclose(taught.scores[0, j, :n].numpy(), alone.object_scores, atol=1e-3)
+    assert torch.allclose(taught.destination.sum(-1)[batch.valid], torch.tensor(1.0))
+
+
+def test_a_student_learns_the_teachers_scores(generated_scenes: Path, tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    torch.set_num_threads(1)
+    teachers = Teachers([str(SHIPPED)])
+    scenes = load_split(generated_scenes / "train", progress=False, limit=3)
+    vocab = teachers.members[0].vocab
+    student = Listener(ListenerConfig(vocab_size=len(vocab)))  # knows nothing yet
+    optimizer = torch.optim.AdamW(student.parameters(), lr=3e-3)
+    batch = make_batch(scenes, vocab, 12, np.random.default_rng(0), jitter=False)
+    taught = teachers.read(batch)
+    gaps = []
+    for _ in range(30):
+        loss, parts = batch_loss(student, batch, hardest=0.0, teacher=taught)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        gaps.append(parts["taught"])
+    assert {"taught", "taught_clarified", "taught_destination"} <= set(parts)
+    assert gaps[-1] < 0.5 * gaps[0]
+    # the command: the teachers are recorded and a resumed run goes on with them
+    out = tmp_path / "student.pt"
+    log = open("/dev/null", "w")  # noqa: SIM115
+    state = train(GrounderTrainOptions(data=str(generated_scenes), out=str(out), epochs=1,
+                                       scenes_per_batch=3, sentences_per_scene=8,
+                                       init=str(SHIPPED), teachers=[str(SHIPPED)],
+                                       progress=False), log=log)
+    assert np.isfinite(state["history"][0]["taught"])
+    state = train(GrounderTrainOptions(data=str(generated_scenes), out=str(out), epochs=2,
+                                       scenes_per_batch=3, sentences_per_scene=8,
+                                       resume=True, progress=False), log=log)
+    assert state["options"]["teachers"] == [str(SHIPPED)] and "taught" in state["history"][1]
+    with pytest.raises(TrainingError, match="--teacher .*nothing.pt: no such file"):
+        train(GrounderTrainOptions(data=str(generated_scenes), teachers=["nothing.pt"],
+                                   progress=False))
+    with pytest.raises(TrainingError, match="--distill-weight must be 0 or more"):
+        train(GrounderTrainOptions(data=str(generated_scenes), teachers=[str(SHIPPED)],
+                                   distill_weight=-1.0, progress=False))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -14,6 +15,8 @@ from orchestrator.checkpoints import read_checkpoint
 from orchestrator.imaging import height_map
 from plugins.detector.ssd import OPTION_DEFAULTS as DEFAULTS  # the plugin's, in one place
 from plugins.detector.ssd.model import (
+    PIXEL_MEAN,
+    PIXEL_SPREAD,
     DetectorConfig,
     SSDObjectness,
     anchors,
@@ -56,17 +59,34 @@ def network_input(images: torch.Tensor, heights: torch.Tensor | None) -> torch.T
     return rgb if heights is None else torch.cat([rgb, heights.float()], 1)
 
 
-def _raw(model: SSDObjectness, anchor_boxes: torch.Tensor, images: torch.Tensor
+def standardized_input(images: torch.Tensor, heights: torch.Tensor | None) -> torch.Tensor:
+    """network_input() already standardized for SSDObjectness.read_standardized, written
+    in one pass into the channels-last layout the loaded network reads fastest."""
+    n, _, side, _ = images.shape
+    out = torch.empty((n, 3 if heights is None else 4, side, side),
+                      memory_format=torch.channels_last)
+    rgb = out[:, :3]
+    torch.div(images, 255.0, out=rgb)
+    rgb.sub_(PIXEL_MEAN).div_(PIXEL_SPREAD)  # the same operations as forward(), in order
+    if heights is not None:
+        out[:, 3:].copy_(heights)
+    return out
+
+
+Network = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]  # -> offsets, logits
+
+
+def _raw(network: Network, anchor_boxes: torch.Tensor, images: torch.Tensor
          ) -> tuple[torch.Tensor, torch.Tensor]:
     """Per anchor, the decoded (cx, cy, w, h) box and the objectness: (N, A, 4), (N, A)."""
-    offsets, logits = model(images)
+    offsets, logits = network(images)
     scores = torch.softmax(logits.float(), -1)[..., 1].cpu()
     return decode(offsets.float().cpu(), anchor_boxes), scores
 
 
 @torch.no_grad()
 def predict(
-    model: SSDObjectness,
+    network: Network,
     anchor_boxes: torch.Tensor,
     images: torch.Tensor,
     score_threshold: float,
@@ -74,26 +94,33 @@ def predict(
     max_detections: int,
     mirror: torch.Tensor | None = None,
 ) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """Network input (N, C, S, S) (see network_input) -> per image (xyxy normalised boxes, scores),
-    best first, after thresholding, NMS and the cap.
+    """Network input (N, C, S, S) -> per image (xyxy normalised boxes, scores), best first,
+    after thresholding, NMS and the cap. `network`: the model, given network_input(), or
+    its read_standardized, given standardized_input().
 
     With `mirror` (mirrored_anchors of the model's config), each image is also read
     flipped left-right, and every anchor's box and objectness are the mean of its own and
     its mirror anchor's in the flipped reading: two looks at every object."""
     if mirror is None:
-        centred, scores = _raw(model, anchor_boxes, images)
+        offsets, logits = network(images)
+        scores = torch.softmax(logits.float(), -1)[..., 1].cpu()
+        offsets = offsets.float().cpu()
+        # only the anchors above the threshold are decoded: a few dozen of 32,256
+        kept = [s >= score_threshold for s in scores]
+        picked = [(cxcywh_to_xyxy(decode(o[k], anchor_boxes[k])).clamp(0.0, 1.0), s[k])
+                  for o, s, k in zip(offsets, scores, kept, strict=True)]
     else:
-        both, both_scores = _raw(model, anchor_boxes, torch.cat([images, images.flip(3)]))
+        both, both_scores = _raw(network, anchor_boxes, torch.cat([images, images.flip(3)]))
         n = len(images)
         flipped = both[n:, mirror].clone()
         flipped[..., 0] = 1.0 - flipped[..., 0]
         centred = (both[:n] + flipped) / 2
         scores = (both_scores[:n] + both_scores[n:, mirror]) / 2
-    boxes = cxcywh_to_xyxy(centred).clamp(0.0, 1.0)
+        boxes = cxcywh_to_xyxy(centred).clamp(0.0, 1.0)
+        picked = [(b[s >= score_threshold], s[s >= score_threshold])
+                  for b, s in zip(boxes, scores, strict=True)]
     out = []
-    for b, s in zip(boxes, scores, strict=True):
-        keep = s >= score_threshold
-        b, s = b[keep], s[keep]
+    for b, s in picked:
         # a stable sort: a confident network ties many scores at 1.0, and ties must break
         # the same way (by anchor) whatever the threshold, so that a lower cut only adds
         # boxes below the higher one's (detector_rank against detector_detect)
@@ -154,11 +181,11 @@ class LoadedDetector:
                 raise ValueError("this ssd-objectness checkpoint was trained on RGB + depth "
                                  "(in_channels 4): detect() needs the frame's depth map")
             heights = depth_tensor(depth, side)[None]
-        image = network_input(image_tensor(rgb, side)[None], heights).contiguous(
-            memory_format=torch.channels_last)
+        image = standardized_input(image_tensor(rgb, side)[None], heights)
         mirror = self.mirror if flip else None
-        boxes, scores = predict(self.model, self.anchor_boxes, image.to(self.device),
-                                score_threshold, nms_iou, max_detections, mirror)[0]
+        boxes, scores = predict(self.model.read_standardized, self.anchor_boxes,
+                                image.to(self.device), score_threshold, nms_iou,
+                                max_detections, mirror)[0]
         scale = torch.tensor([width, height, width, height], dtype=torch.float32)
         pixels = (boxes * scale).tolist()
         return [([x0, y0, x1 - x0, y1 - y0], float(score))

@@ -23,6 +23,7 @@ from torch.nn import functional as F
 # small fractions of an anchor, log-size ratios larger, and both then have similar spread.
 CENTER_VARIANCE = 0.1
 SIZE_VARIANCE = 0.2
+PIXEL_MEAN, PIXEL_SPREAD = 0.45, 0.25  # RGB in [0, 1] -> roughly zero-mean, unit spread
 
 
 @dataclass(frozen=True)
@@ -111,12 +112,18 @@ class SSDObjectness(nn.Module):
         nn.init.zeros_(self.box_head.bias)
 
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Input (N, C, S, S): RGB in [0, 1], then the height map where C is 4."""
         if images.ndim != 4 or images.shape[1] != self.config.in_channels:
             raise ValueError(f"the network takes (N, {self.config.in_channels}, S, S) input, "
                              f"not shape {tuple(images.shape)}")
-        x = (images[:, :3] - 0.45) / 0.25  # roughly zero-mean, unit-spread pixels
+        x = (images[:, :3] - PIXEL_MEAN) / PIXEL_SPREAD
         if images.shape[1] > 3:  # the height map already has about unit spread
             x = torch.cat([x, images[:, 3:]], 1)
+        return self.read_standardized(x)
+
+    def read_standardized(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """forward() on input whose RGB is already standardized (inference builds it so,
+        in one pass, in the channels-last layout: detect.standardized_input)."""
         x = self.stem(x)
         c8 = self.stage8(x)
         c16 = self.stage16(c8)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import re
 import zlib
 from collections import Counter
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import torch
@@ -70,3 +70,33 @@ class Vocabulary:
         ids = torch.tensor([[w[0] for w in row] for row in rows], dtype=torch.long)
         grams = torch.tensor([[w[1] for w in row] for row in rows], dtype=torch.long)
         return ids, grams
+
+
+# --- grids: B pictures with up to K sentences each, as training batches hold them --------
+
+SentenceVectors = Callable[[list[str]], torch.Tensor]  # texts -> (S, D); '' -> zeros
+
+
+def flat_grid(texts: list[list[str]]) -> tuple[int, list[str]]:
+    """B lists of up to K sentences -> K and the B * K sentences, '' where a row is short."""
+    k = max(len(t) for t in texts)
+    return k, [t for row in texts for t in row + [""] * (k - len(row))]
+
+
+def encode_grid(vocab: Vocabulary, texts: list[list[str]]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sentences per picture (B lists of K, '' for none) -> ids (B, K, L), grams."""
+    b, (k, flat) = len(texts), flat_grid(texts)
+    ids, grams = vocab.encode([t or "<pad>" for t in flat])
+    empty = torch.tensor([not t for t in flat])
+    ids[empty], grams[empty] = 0, 0
+    ids[empty, 0] = 1  # an empty slot reads as one UNK word so the LSTM has something
+    return ids.reshape(b, k, -1), grams.reshape(b, k, *grams.shape[1:])
+
+
+def vector_grid(table: SentenceVectors | None, texts: list[list[str]]
+                ) -> torch.Tensor | None:
+    """The pretrained encoder's vectors (B, K, D) of a grid of sentences, if it reads them."""
+    if table is None:
+        return None
+    k, flat = flat_grid(texts)
+    return table(flat).reshape(len(texts), k, -1)

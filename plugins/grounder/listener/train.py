@@ -30,6 +30,9 @@ detector kept misled it (docs/grounder.md). A detector box stands for the object
 overlaps with IoU >= 0.5 (the best such box per object; further ones are duplicates,
 neither right nor wrong); boxes on no object are wrong for every sentence; an object the
 detector missed keeps its ground-truth box, so every sentence still has its target.
+
+Teachers (`--teacher`, distill.py): trained listeners read every batch too, and the
+student also learns to rank the candidates as their mean does.
 """
 
 from __future__ import annotations
@@ -61,7 +64,14 @@ from orchestrator.imaging import height_map
 from orchestrator.progress import ProgressBar
 from orchestrator.scenario import PALETTE
 from orchestrator.types import BOX_CODES
-from plugins.grounder.listener.features import CROP, scene_features
+from plugins.grounder.listener.distill import (
+    DESTINATION_WEIGHT,
+    Teachers,
+    TeacherTargets,
+    destination_loss,
+    ranking_loss,
+)
+from plugins.grounder.listener.features import CROP, SceneFeatures, scene_features
 from plugins.grounder.listener.model import (
     CHECKPOINT_FORMAT,
     Listener,
@@ -71,7 +81,7 @@ from plugins.grounder.listener.model import (
 )
 from plugins.grounder.listener.sentence import DIM as SENTENCE_DIM
 from plugins.grounder.listener.sentence import SentenceTable
-from plugins.grounder.listener.text import Vocabulary
+from plugins.grounder.listener.text import SentenceVectors, Vocabulary, encode_grid, vector_grid
 from training.generate import read_depth, scene_records
 from training.scenes import KINDS
 
@@ -113,6 +123,9 @@ class GrounderTrainOptions:
     # the sentence encoder, a dropped word is one only the encoder can still read
     word_dropout: float | None = None
     crop: int | None = None  # crop side for the CNN (the config's 32 when None)
+    # listeners whose mean scores the student also learns to give (distill.py)
+    teachers: list[str] = field(default_factory=list)
+    distill_weight: float = 1.0
     weight_decay: float = 1e-4
     min_pixels: int = 30
     progress: bool = True
@@ -292,22 +305,6 @@ def detector_candidates(scene: Scene, proposals: np.ndarray) -> Candidates:
     return Candidates(boxes, primary, np.concatenate([owner, missed]).astype(np.int64))
 
 
-def _flat_grid(texts: list[list[str]]) -> tuple[int, list[str]]:
-    """B lists of up to K sentences -> K and the B * K sentences, '' where a row is short."""
-    k = max(len(t) for t in texts)
-    return k, [t for row in texts for t in row + [""] * (k - len(row))]
-
-
-def _encode_grid(vocab: Vocabulary, texts: list[list[str]]) -> tuple[torch.Tensor, torch.Tensor]:
-    """Sentences per picture (B lists of K, '' for none) -> ids (B, K, L), grams."""
-    b, (k, flat) = len(texts), _flat_grid(texts)
-    ids, grams = vocab.encode([t or "<pad>" for t in flat])
-    empty = torch.tensor([not t for t in flat])
-    ids[empty], grams[empty] = 0, 0
-    ids[empty, 0] = 1  # an empty slot reads as one UNK word so the LSTM has something
-    return ids.reshape(b, k, -1), grams.reshape(b, k, *grams.shape[1:])
-
-
 # --- loss ---------------------------------------------------------------------------
 
 
@@ -340,17 +337,12 @@ class Batch:
     colors: torch.Tensor  # (B, N, C) 0/1, -1 where unknown or padding
     vectors: torch.Tensor | None = None  # (B, K, D) pretrained sentence vectors, if read
     answer_vectors: torch.Tensor | None = None  # (B, A, D)
-
-
-SentenceVectors = Callable[[list[str]], torch.Tensor]  # texts -> (S, D); '' -> zeros
-
-
-def _vector_grid(table: SentenceVectors | None, texts: list[list[str]]
-                 ) -> torch.Tensor | None:
-    if table is None:
-        return None
-    k, flat = _flat_grid(texts)
-    return table(flat).reshape(len(texts), k, -1)
+    # what the batch was made from, for teachers that read it again (distill.py)
+    texts: list[list[str]] = field(default_factory=list)  # (B, K) sentences, '' padding
+    replies: list[list[str]] = field(default_factory=list)  # (B, A) answers
+    features: list[SceneFeatures] = field(default_factory=list)  # per picture
+    sources: list[Scene] = field(default_factory=list)
+    candidates: list[Candidates] = field(default_factory=list)
 
 
 def make_batch(scenes: list[Scene], vocab: Vocabulary, per_scene: int,
@@ -374,13 +366,13 @@ def make_batch(scenes: list[Scene], vocab: Vocabulary, per_scene: int,
     b, n = batch.mask.shape
     k = max(len(c) for c in chosen)
     texts = [[s.text for s in c] for c in chosen]
-    ids, grams = _encode_grid(vocab, texts)
+    ids, grams = encode_grid(vocab, texts)
     # only sentences with answers get one (a quarter of them): no LSTM time on padding
     answered = [[j for j, s in enumerate(c) if s.answers] or [0] for c in chosen]
     replies = [[(c[j].answers[int(rng.integers(len(c[j].answers)))] if c[j].answers else "")
                 for j in rows] for c, rows in zip(chosen, answered, strict=True)]
-    answer_ids, answer_grams = _encode_grid(vocab, replies)
-    vectors, answer_vectors = _vector_grid(table, texts), _vector_grid(table, replies)
+    answer_ids, answer_grams = encode_grid(vocab, replies)
+    vectors, answer_vectors = vector_grid(table, texts), vector_grid(table, replies)
     width = answer_ids.shape[1]
     answer_of = torch.tensor([rows + [0] * (width - len(rows)) for rows in answered])
     answer_valid = torch.tensor([[bool(r) for r in row + [""] * (width - len(row))]
@@ -408,7 +400,7 @@ def make_batch(scenes: list[Scene], vocab: Vocabulary, per_scene: int,
         colors[i, on] = torch.from_numpy(scene.colors[found.owner[on]])
     return Batch(batch, ids, grams, answer_ids, answer_grams, answer_of, answer_valid, valid,
                  target, destination, fits, neutral, quadrant, kinds, colors, vectors,
-                 answer_vectors)
+                 answer_vectors, texts, replies, features, list(scenes), sets)
 
 
 class AttributeHeads(nn.Module):
@@ -442,6 +434,7 @@ def lookalike_loss(scores: torch.Tensor, target: torch.Tensor, fits: torch.Tenso
 
 def batch_loss(model: Listener, batch: Batch, hardest: float = HARDEST_WEIGHT,
                attributes: AttributeHeads | None = None,
+               teacher: TeacherTargets | None = None, distill_weight: float = 1.0,
                ) -> tuple[torch.Tensor, dict[str, float]]:
     encoded = model.objects(batch.scenes)
     scores = model.scores(batch.scenes, batch.ids, batch.grams, encoded,
@@ -488,6 +481,16 @@ def batch_loss(model: Listener, batch: Batch, hardest: float = HARDEST_WEIGHT,
     parts = {"object": loss_object, "sentence": loss_sentence,
              "clarified": loss_clarified, "lookalike": loss_lookalike,
              "destination": loss_destination}
+    if teacher is not None:  # the teachers' rankings (distill.py)
+        real = mask[:, None, :]
+        parts["taught"] = ranking_loss(scores, teacher.scores, valid[..., None] & real)
+        taught_sum = teacher.scores.gather(1, index) + teacher.replies
+        parts["taught_clarified"] = ranking_loss(summed, taught_sum,
+                                                 batch.answer_valid[..., None] & real)
+        parts["taught_destination"] = destination_loss(
+            logits, teacher.destination[:, :d].reshape(-1, 4), picked)
+        total = total + distill_weight * (parts["taught"] + parts["taught_clarified"]
+                                          + DESTINATION_WEIGHT * parts["taught_destination"])
     if attributes is not None:
         parts["kind"], parts["color"] = attributes.loss(encoded[0], batch)
         total = total + ATTRIBUTE_WEIGHT * (parts["kind"] + parts["color"])
@@ -610,6 +613,8 @@ def _validate(options: GrounderTrainOptions) -> None:
                             "at least 1")
     if options.word_dropout is not None and not 0.0 <= options.word_dropout < 1.0:
         raise TrainingError(f"--word-dropout must be in [0, 1), not {options.word_dropout}")
+    if options.distill_weight < 0 or not math.isfinite(options.distill_weight):
+        raise TrainingError(f"--distill-weight must be 0 or more, not {options.distill_weight}")
     if options.crop is not None and not 8 <= options.crop <= 128:
         raise TrainingError(f"--crop must be 8 to 128 pixels, not {options.crop}")
     if not (Path(options.data) / "train").is_dir():
@@ -627,7 +632,11 @@ def train(options: GrounderTrainOptions, log: Any = None) -> dict[str, Any]:
         state = read_training_checkpoint(out, "listener", CHECKPOINT_FORMAT, "--resume")
         # a resumed run goes on with the boxes it began with, whatever the command says
         options.detector = state["options"].get("detector") or options.detector
+        options.teachers = list(state["options"].get("teachers") or options.teachers)
+        options.distill_weight = state["options"].get("distill_weight",
+                                                      options.distill_weight)
     proposer = detector_proposer(options.detector) if options.detector else None
+    teachers = Teachers(options.teachers) if options.teachers else None
     scenes = load_split(Path(options.data) / "train", options.min_pixels, options.max_scenes,
                         options.progress, proposer)
     val_dir = Path(options.data) / "val"
@@ -708,7 +717,9 @@ def train(options: GrounderTrainOptions, log: Any = None) -> dict[str, Any]:
             # from trained weights there is no collapse to fear: the hardest pair at once
             ramp = 1.0 if options.init else \
                 min(1.0, global_step / (HARDEST_RAMP * steps_per_epoch))
-            loss, parts = batch_loss(model, batch, HARDEST_WEIGHT * ramp, heads)
+            taught = teachers.read(batch) if teachers is not None else None
+            loss, parts = batch_loss(model, batch, HARDEST_WEIGHT * ramp, heads, taught,
+                                     options.distill_weight)
             optimizer.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
