@@ -159,3 +159,26 @@ def test_position_relation_and_ordinal_words_are_true_of_the_settled_scene(data:
                         assert word in text or (fact["rank"] == 1 and extreme in text)
                     checked["ordinal"] += 1
     assert all(n > 0 for n in checked.values()), checked
+
+
+def test_the_generator_never_writes_the_words_kept_for_measuring_unseen_phrasing(data: Path):
+    """bench/restyle.py measures words no training sentence holds; the generator's word
+    lists must stay clear of them, or that figure stops meaning what the README says."""
+    import re
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+    from restyle import SYNONYMS
+
+    from training.instructions import COLOR_WORDS, NOUN_KINDS
+
+    held_out = set(SYNONYMS.values())
+    listed = {w for words in COLOR_WORDS.values() for phrase in words for w in phrase.split()}
+    listed |= {w for phrase in NOUN_KINDS for w in phrase.split()}
+    assert not listed & held_out
+    for split in ("train", "zeroshot"):
+        for path, _ in _scenes(data, split):
+            for instruction in load_scenario(path).instructions:
+                for text in (instruction.text, *instruction.answers):
+                    words = set(re.findall(r"[a-z]+", text.lower()))
+                    assert not words & held_out, text

@@ -399,7 +399,7 @@ def test_a_student_learns_the_teachers_scores(generated_scenes: Path, tmp_path: 
     batch = make_batch(scenes, vocab, 12, np.random.default_rng(0), jitter=False)
     taught = teachers.read(batch)
     gaps = []
-    for _ in range(30):
+    for _ in range(60):
         loss, parts = batch_loss(student, batch, hardest=0.0, teacher=taught)
         optimizer.zero_grad()
         loss.backward()

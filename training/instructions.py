@@ -78,12 +78,23 @@ def observe_scene(robot: Any, kinds: dict[str, str], labels: np.ndarray,
 # --- words ---------------------------------------------------------------------------
 
 COLOR_WORDS = {
-    # (the plain word most of the time, as people say it)
-    "red": ("red",) * 5 + ("scarlet", "reddish"), "orange": ("orange",),
-    "yellow": ("yellow",), "green": ("green",) * 5 + ("greenish",),
-    "blue": ("blue",) * 5 + ("bluish",), "purple": ("purple",) * 3 + ("violet",),
-    "pink": ("pink",) * 5 + ("pinkish",), "brown": ("brown",) * 5 + ("brownish",),
-    "black": ("black",), "white": ("white",), "gray": ("gray",) * 3 + ("grey", "grey", "silver"),
+    # the plain word most of the time, as people say it, then the shades they also use;
+    # bench/restyle.py's synonyms stay out, so that it keeps measuring unseen words
+    "red": ("red",) * 9 + ("scarlet", "reddish", "cherry", "ruby", "bright red", "maroon"),
+    "orange": ("orange",) * 9 + ("orangey", "orangish", "amber", "bright orange", "tangerine"),
+    "yellow": ("yellow",) * 9 + ("yellowish", "lemon", "mustard", "canary", "bright yellow"),
+    "green": ("green",) * 9 + ("greenish", "lime", "grass green", "leafy green", "kelly green"),
+    "blue": ("blue",) * 9 + ("bluish", "blueish", "royal blue", "cobalt", "azure",
+                            "bright blue"),
+    "purple": ("purple",) * 9 + ("violet", "purplish", "lilac", "lavender", "mauve", "grape"),
+    "pink": ("pink",) * 9 + ("pinkish", "salmon", "light pink", "bubblegum", "baby pink"),
+    "brown": ("brown",) * 9 + ("brownish", "chestnut", "caramel", "tan", "dark brown",
+                              "coffee-coloured"),
+    "black": ("black",) * 9 + ("blackish", "charcoal", "ebony", "pitch black", "inky"),
+    "white": ("white",) * 9 + ("whitish", "off-white", "snow white", "cream", "pearl",
+                              "milky white"),
+    "gray": ("gray",) * 6 + ("grey",) * 3 + ("grayish", "greyish", "silver", "ash",
+                                           "gunmetal", "pewter", "steel gray"),
 }
 # Every word that names objects, and the kinds it covers.
 NOUN_KINDS: dict[str, frozenset[str]] = {}
@@ -144,7 +155,7 @@ BIG = ("big", "large", "bigger", "larger", "huge")
 SMALL = ("small", "little", "smaller", "tiny")
 
 VERBS_PUT = ("put", "place", "drop", "toss", "throw", "stick", "chuck", "set", "pop", "dump",
-             "lay")
+             "lay", "stow", "plop", "stash", "deposit", "pack")
 VERBS_MOVE = ("move", "shift", "transfer", "bring", "carry", "relocate", "slide", "get",
               "take", "send")
 VERBS_GRAB = ("grab", "take", "pick up", "get", "fetch", "lift", "snatch", "pick")
@@ -300,6 +311,10 @@ class Description:
 def _nouns_for(t: Thing, rng: Rng) -> str:
     r = rng.random()
     if r < 0.72 or not t.kind.categories and r < 0.9:
+        # the kind's first noun, the one most people use, a quarter of the time beside
+        # its even share of the rest
+        if rng.random() < 0.25:
+            return t.kind.nouns[0]
         return str(rng.choice(t.kind.nouns))
     if r < 0.9 and t.kind.categories:
         return str(rng.choice(t.kind.categories))
@@ -485,7 +500,7 @@ def _relative_box(source: str, dest: str, rng: Rng) -> str | None:
 def color_phrase(pred: Pred, rng: Rng) -> str:
     if pred.kind == "color":
         return str(rng.choice(COLOR_WORDS[pred.value]))
-    a, b = pred.value
+    a, b = (str(rng.choice(COLOR_WORDS[c])) for c in pred.value)
     style = rng.integers(3)
     if style == 0:
         return f"{a} and {b}"

@@ -76,13 +76,12 @@ class Teachers:
             encoded = teacher.model.objects(scenes)
             table = teacher.sentences.encode if teacher.sentences is not None else None
             ids, grams = encode_grid(teacher.vocab, batch.texts)
-            scores.append(teacher.model.scores(scenes, ids, grams, encoded,
-                                               vector_grid(table, batch.texts)))
+            vectors = vector_grid(table, batch.texts)
+            scores.append(teacher.model.scores(scenes, ids, grams, encoded, vectors))
             a_ids, a_grams = encode_grid(teacher.vocab, batch.replies)
             replies.append(teacher.model.scores(scenes, a_ids, a_grams, encoded,
                                                 vector_grid(table, batch.replies)))
             b, k, length = ids.shape
-            vectors = vector_grid(table, batch.texts)
             logits = teacher.model.destination_logits(
                 ids.reshape(b * k, length), grams.reshape(b * k, length, -1),
                 batch.quadrant.reshape(-1),
