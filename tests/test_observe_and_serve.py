@@ -46,6 +46,9 @@ def start(args: list[str], tmp_path: Path, name: str) -> tuple[subprocess.Popen,
         stderr=err.open("w"),
         cwd=ROOT,
         env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        # a test run started in the background (`cmd &` in a script) hands its children
+        # SIGINT ignored; these tests stop the processes with Ctrl-C, so restore it
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     return proc, out, err
 
