@@ -24,7 +24,7 @@ from torch.nn import functional as F
 from orchestrator.errors import TrainingError
 from plugins.grounder.listener.features import crops
 from plugins.grounder.listener.inference import LoadedListener
-from plugins.grounder.listener.model import collate
+from plugins.grounder.listener.model import SceneBatch, collate
 from plugins.grounder.listener.text import encode_grid, vector_grid
 
 if TYPE_CHECKING:
@@ -65,14 +65,17 @@ class Teachers:
         """The mean of the teachers' scores for a training batch, each
         teacher reading the same candidates with crops cut at its own side."""
         scores, replies, destination = [], [], []
+        read_at: dict[int, SceneBatch] = {}  # crop side -> the batch collated at that side
         for teacher in self.members:
             side = teacher.model.config.crop
-            features = [f if f.crops.shape[-1] == side else
-                        replace(f, crops=crops(s.rgb, s.heights.astype(np.float32), c.boxes,
-                                               side))
-                        for f, s, c in zip(batch.features, batch.sources, batch.candidates,
-                                           strict=True)]
-            scenes = collate(features)
+            if side not in read_at:  # teachers sharing a crop side share its crops
+                features = [f if f.crops.shape[-1] == side else
+                            replace(f, crops=crops(s.rgb, s.heights.astype(np.float32),
+                                                   c.boxes, side))
+                            for f, s, c in zip(batch.features, batch.sources,
+                                               batch.candidates, strict=True)]
+                read_at[side] = collate(features)
+            scenes = read_at[side]
             encoded = teacher.model.objects(scenes)
             table = teacher.sentences.encode if teacher.sentences is not None else None
             ids, grams = encode_grid(teacher.vocab, batch.texts)
