@@ -16,6 +16,7 @@ from orchestrator.checkpoints import resume_path
 from orchestrator.config import load_config
 from orchestrator.types import BBox, CameraFrame, Detection
 from plugins.grounder.listener import ListenerGrounder
+from plugins.grounder.listener.colours import colour_alias
 from plugins.grounder.listener.distill import Teachers, ranking_loss
 from plugins.grounder.listener.model import Listener, ListenerConfig
 from plugins.grounder.listener.text import Vocabulary, tokenize, word_ngrams
@@ -252,6 +253,35 @@ def test_train_command_refuses_a_folder_without_scenes(tmp_path: Path) -> None:
         train(GrounderTrainOptions(data=str(tmp_path / "nothing"), progress=False))
     with pytest.raises(TrainingError, match="--lr must be in"):
         train(GrounderTrainOptions(data=str(tmp_path), lr=0.0, progress=False))
+
+
+def test_a_colour_name_never_learnt_reads_as_the_palette_colour_it_means() -> None:
+    vocab = Vocabulary.build(["the red can", "the red box", "the maroon can"] * 2,
+                             aliases=colour_alias)
+    assert torch.equal(vocab.encode(["the crimson can"])[0], vocab.encode(["the red can"])[0])
+    assert torch.equal(vocab.encode(["crimsonish"])[1], vocab.encode(["red"])[1])
+    # a word it learnt keeps its own id, even one the table knows
+    assert vocab.encode(["maroon"])[0][0, 0] == vocab.index["maroon"] != vocab.index["red"]
+    # a colour whose palette word it never learnt, and a word that is no colour: UNK
+    assert vocab.encode(["navy", "gizmo"])[0][:, 0].tolist() == [1, 1]
+    assert colour_alias("navy") == "blue" and colour_alias("table") is None
+
+
+def test_the_shipped_listener_reads_crimson_as_red_unless_told_not_to(
+        shipped: ListenerGrounder, generated_scenes: Path) -> None:
+    frame, detections, _ = _frame_and_boxes(generated_scenes)
+
+    def scores(grounder: ListenerGrounder, text: str) -> list[float]:
+        return list(grounder.grounder_ground(sentences=[text], frame=frame,
+                                             detections=detections).object_scores)
+
+    assert scores(shipped, "the crimson thing") == scores(shipped, "the red thing")
+    literal = ListenerGrounder({"colour_names": False})
+    assert scores(literal, "the red thing") == scores(shipped, "the red thing")
+    assert not np.allclose(scores(literal, "the crimson thing"),
+                           scores(shipped, "the crimson thing"))
+    with pytest.raises(ValueError, match="'colour_names' must be true or false"):
+        ListenerGrounder({"colour_names": "yes"})
 
 
 def test_a_missing_checkpoint_or_a_bad_option_is_a_clear_error(tmp_path: Path) -> None:

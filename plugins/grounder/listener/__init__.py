@@ -14,6 +14,9 @@ above 0.5), the product over all sentences. Options:
   `config/ensemble.yaml` reads the three shipped listeners as one: a few points better
   on every split, for three times the grounding time, which takes the decision past its
   100 ms budget on a 2-core CPU (docs/grounder.md), hence not the default.
+* `colour_names` — read a colour name the listener never learnt ("crimson", "navy",
+  "teal") as the palette colour it means (`colours.py`); default true. False reads every
+  word exactly as training did, unknown ones as UNK plus their letter trigrams.
 
 Train with `saypick train grounder` (docs/grounder.md). torch is imported only when the
 plugin is constructed, so listing plugins stays fast.
@@ -24,10 +27,10 @@ from __future__ import annotations
 from typing import Any
 
 from orchestrator.hookspecs import hookimpl
-from orchestrator.options import file_option, reject_unknown
+from orchestrator.options import file_option, flag_option, reject_unknown
 from orchestrator.types import BOX_CODES, CameraFrame, Detection, Grounding
 
-OPTION_DEFAULTS: dict[str, Any] = {"checkpoint": "models/grounder.pt"}
+OPTION_DEFAULTS: dict[str, Any] = {"checkpoint": "models/grounder.pt", "colour_names": True}
 TRAIN_HINT = ("saypick train grounder --data data --out models/grounder.pt "
               "(after `saypick data generate --split train` and `--split val`)")
 
@@ -40,6 +43,7 @@ class ListenerGrounder:
         options = dict(options or {})
         owner = "listener grounder"
         reject_unknown(owner, options, OPTION_DEFAULTS)
+        colour_names = flag_option(owner, options, OPTION_DEFAULTS, "colour_names")
         given = options.get("checkpoint", OPTION_DEFAULTS["checkpoint"])
         listed = given if isinstance(given, list) else [given]
         if not listed:
@@ -56,7 +60,7 @@ class ListenerGrounder:
         members = []
         for path in self.checkpoints:
             try:
-                members.append(LoadedListener.from_checkpoint(path))
+                members.append(LoadedListener.from_checkpoint(path, colour_names))
             except (OSError, RuntimeError, KeyError, ValueError) as exc:
                 raise ValueError(f"{owner}: cannot load {path}: {exc}") from exc
         self.listener = ListenerEnsemble(members)

@@ -10,6 +10,7 @@ import torch
 
 from orchestrator.checkpoints import read_checkpoint
 from orchestrator.imaging import height_map
+from plugins.grounder.listener.colours import colour_alias
 from plugins.grounder.listener.features import SceneFeatures, crops, scene_features
 from plugins.grounder.listener.model import (
     CHECKPOINT_FORMAT,
@@ -75,7 +76,9 @@ class LoadedListener:
     _seen: _Seen | None = field(default=None, repr=False)
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path) -> LoadedListener:
+    def from_checkpoint(cls, path: str | Path, colour_names: bool = False) -> LoadedListener:
+        """`colour_names`: read a colour name it never learnt as its palette colour's
+        word (colours.py); off, the words are read exactly as in training."""
         data = read_checkpoint(path, "listener", CHECKPOINT_FORMAT)
         model = Listener(ListenerConfig(**data["config"]))
         model.load_state_dict(data["model"])
@@ -83,7 +86,8 @@ class LoadedListener:
         model.cnn.channels_last()
         meta = {k: data.get(k) for k in ("epoch", "epochs", "history", "options")}
         encoder = shared_encoder() if model.config.sentence_dim else None
-        return cls(model, Vocabulary(data["vocab"]), meta, encoder)
+        vocab = Vocabulary(data["vocab"], aliases=colour_alias if colour_names else None)
+        return cls(model, vocab, meta, encoder)
 
     @torch.no_grad()
     def ground(self, sentences: list[str], rgb: np.ndarray, depth: np.ndarray,
