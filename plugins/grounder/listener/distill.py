@@ -56,7 +56,9 @@ class Teachers:
         self.members: list[LoadedListener] = []
         for path in paths:
             try:
-                self.members.append(LoadedListener.from_checkpoint(path))
+                # as the plugin reads by default: a teacher trained on fewer words
+                # reads a newer shade as its palette colour, not as UNK
+                self.members.append(LoadedListener.from_checkpoint(path, colour_names=True))
             except (OSError, RuntimeError, KeyError, ValueError) as exc:
                 raise TrainingError(f"--teacher {path}: {exc}") from exc
 
