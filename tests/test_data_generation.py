@@ -14,7 +14,7 @@ from orchestrator.types import BOX_CODES
 from plugins.robot.pybullet import PyBulletRobot
 from plugins.robot.pybullet.workcell import BinLayout
 from training.generate import generate, image_boxes
-from training.instructions import ORDINALS, SHAPE_AFTER, SHAPE_BEFORE
+from training.instructions import ORDINALS
 from training.scenes import is_zeroshot, sample_scene
 
 SIZE = 256  # small images keep the tests quick; the layout of the files is the same
@@ -159,32 +159,6 @@ def test_position_relation_and_ordinal_words_are_true_of_the_settled_scene(data:
                         assert word in text or (fact["rank"] == 1 and extreme in text)
                     checked["ordinal"] += 1
     assert all(n > 0 for n in checked.values()), checked
-
-
-def test_shape_words_are_true_of_the_settled_objects(data: Path):
-    """"the long box", "the bottle lying on its side": checked against the settled
-    bounding box the file records (x, y footprint and z height)."""
-    checked = 0
-    for _, record in _scenes(data, "train") + _scenes(data, "zeroshot"):
-        objects = {o["id"]: o for o in record["objects"]}
-        for meta in record["instructions"]:
-            for fact in meta["facts"]:
-                if fact["type"] != "shape":
-                    continue
-                lo, hi = objects[meta["target"]]["aabb"]
-                x, y, z = (h - low for h, low in zip(hi, lo, strict=True))
-                shape = fact["shape"]
-                if shape == "upright":
-                    assert z > 1.2 * min(x, y), meta["text"]
-                elif shape in ("long", "lying"):
-                    assert z < max(x, y), meta["text"]
-                else:
-                    assert z < 0.5 * min(x, y), meta["text"]
-                if meta["noise"] is None:
-                    words = SHAPE_BEFORE[shape] + SHAPE_AFTER[shape]
-                    assert any(w in meta["text"].lower() for w in words), meta["text"]
-                checked += 1
-    assert checked > 0
 
 
 def test_the_generator_never_writes_the_words_kept_for_measuring_unseen_phrasing(data: Path):

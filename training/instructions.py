@@ -153,22 +153,6 @@ RELATION_PHRASES = {
 ORDINALS = ("first", "second", "third", "fourth", "fifth")
 BIG = ("big", "large", "bigger", "larger", "huge")
 SMALL = ("small", "little", "smaller", "tiny")
-# What an object's shape and pose look like from above: before the noun ("the long
-# box") or after it ("the bottle lying on its side").
-SHAPE_BEFORE = {
-    "long": ("long", "long", "long", "elongated", "longish", "long thin"),
-    "flat": ("flat", "flat", "flat", "thin", "slim", "flattish"),
-    "upright": ("upright", "upright", "standing"),
-    "lying": (),
-}
-SHAPE_AFTER = {
-    "long": (),
-    "flat": ("lying flat",),
-    "upright": ("standing up", "that's standing up", "standing on its end", "standing upright",
-                "that stands upright"),
-    "lying": ("lying down", "lying on its side", "on its side", "that's lying down",
-              "tipped over", "knocked over", "lying sideways"),
-}
 
 VERBS_PUT = ("put", "place", "drop", "toss", "throw", "stick", "chuck", "set", "pop", "dump",
              "lay", "stow", "plop", "stash", "deposit", "pack")
@@ -193,8 +177,8 @@ QWERTY_NEAR = {c: n for c, n in zip("qwertyuiopasdfghjklzxcvbnm",
 
 @dataclass(frozen=True)
 class Pred:
-    """One thing a description says: kind is noun | color | pair | shape | box | region |
-    relation | ordinal | size."""
+    """One thing a description says: kind is noun | color | pair | box | region | relation
+    | ordinal | size."""
 
     kind: str
     value: Any = None
@@ -242,44 +226,6 @@ def relation_holds(rel: str, t: Thing, a: Thing, strict: bool) -> bool:
     raise ValueError(f"unknown relation '{rel}'")
 
 
-def _extent(t: Thing) -> tuple[float, float, float, float]:
-    """The object's own three sides, longest first (from its size where the scenario
-    gives one, else from its settled bounding box), and its settled height."""
-    height = t.hi[2] - t.lo[2]
-    size = t.spec.size
-    if t.spec.shape == "box" and size:
-        sides = sorted(size, reverse=True)
-    elif t.spec.shape == "cylinder" and size:
-        sides = sorted((size[1], 2 * size[0], 2 * size[0]), reverse=True)
-    else:
-        sides = sorted((t.hi[0] - t.lo[0], t.hi[1] - t.lo[1], height), reverse=True)
-    return sides[0], sides[1], sides[2], height
-
-
-def shape_holds(shape: str, t: Thing, strict: bool) -> bool:
-    """Whether `t` is long / flat / upright / lying (strict: clearly; else: arguably).
-    Sizes say nothing exact about meshes, so they are never clearly any of these."""
-    if t.spec.shape == "sphere":
-        return False
-    if strict and not (t.spec.shape in ("box", "cylinder") and t.spec.size):
-        return False
-    first, second, third, height = _extent(t)
-    stretch = first / max(second, 1e-6)
-    standing = height >= (0.75 if strict else 0.6) * first
-    if shape == "long":
-        return stretch >= (2.0 if strict else 1.5) and not standing
-    if shape == "upright":
-        return stretch >= (1.6 if strict else 1.3) and standing
-    if shape == "lying":  # a rod on its side, which could stand: not a flat thing
-        rod = third >= (0.5 if strict else 0.35) * second
-        return (rod and stretch >= (1.6 if strict else 1.3)
-                and height <= (0.6 if strict else 0.7) * first)
-    if shape == "flat":
-        thin = third <= (0.3 if strict else 0.45) * second
-        return thin and height <= (1.5 if strict else 2.0) * third
-    raise ValueError(f"unknown shape word '{shape}'")
-
-
 class Scene:
     """The settled things, with the predicate logic over them."""
 
@@ -301,8 +247,6 @@ class Scene:
                 return not strict
             hits = [c in t.colors for c in pred.value]
             return all(hits) and len(t.colors) == 2 if strict else any(hits)
-        if k == "shape":
-            return shape_holds(pred.value, t, strict)
         if k == "box":
             return t.box == pred.value
         if k == "region":
@@ -399,11 +343,6 @@ def _relation_preds(scene: Scene, t: Thing, rng: Rng) -> list[Pred]:
     return out
 
 
-def _shape_pred(t: Thing, rng: Rng) -> Pred | None:
-    shapes = [q for q in SHAPE_BEFORE if shape_holds(q, t, True)]
-    return Pred("shape", str(rng.choice(shapes))) if shapes else None
-
-
 def _region_pred(t: Thing, rng: Rng) -> Pred | None:
     names = [r for r, (strict, _) in REGIONS.items() if strict(t.u, t.v)]
     return Pred("region", str(rng.choice(names))) if names else None
@@ -417,9 +356,6 @@ def _refiners(scene: Scene, t: Thing, rng: Rng) -> list[Pred]:
         refs.append(colour)
     if t.box is not None:
         refs.append(Pred("box", t.box))
-    shape = _shape_pred(t, rng)
-    if shape is not None and rng.random() < 0.6:
-        refs.append(shape)
     region = _region_pred(t, rng)
     relations = _relation_preds(scene, t, rng)[:1]
     order = rng.permutation(len(refs))
@@ -491,10 +427,6 @@ def describe_unique(scene: Scene, t: Thing, rng: Rng) -> Description | None:
             if done is None:
                 continue
             preds = done
-        shape = _shape_pred(t, rng)
-        if (shape is not None and all(q.kind != "shape" for q in preds) and rng.random() < 0.3
-                and _unique_after(scene, [*preds, shape], t)):
-            preds = [*preds, shape]  # a shape stands out, so people mention it anyway
         return Description(preds, [t.id])
     return None
 
@@ -606,17 +538,6 @@ def noun_phrase(preds: list[Pred], rng: Rng, determiner: bool = True) -> str:
     if colour_word and not size_word and rng.random() < 0.12 and not trailing_colour:
         adjectives = []
         post = f" that is {colour_word}" if rng.random() < 0.5 else f", the {colour_word} one"
-    shape = by.get("shape")
-    if shape is not None:
-        before, after = SHAPE_BEFORE[shape.value], SHAPE_AFTER[shape.value]
-        if before and (not after or rng.random() < 0.6):
-            # after the size word and before the colour, mostly ("the big long red box")
-            at = 1 if adjectives and adjectives[0] == size_word else 0
-            if rng.random() < 0.3:
-                at = int(rng.integers(len(adjectives) + 1))
-            adjectives.insert(at, str(rng.choice(before)))
-        else:
-            post = f" {rng.choice(after)}{post}"
     head = " ".join([*adjectives, noun])
     if ordinal is not None:
         rank, side = ordinal.value
@@ -742,8 +663,6 @@ def facts_of(scene: Scene, preds: list[Pred], target: str) -> list[dict[str, Any
         elif q.kind in ("color", "pair"):
             out.append({"type": "color", "colors": list(q.value) if q.kind == "pair"
                         else [q.value]})
-        elif q.kind == "shape":
-            out.append({"type": "shape", "shape": q.value})
         elif q.kind == "box":
             out.append({"type": "box", "box": q.value})
         elif q.kind == "region":

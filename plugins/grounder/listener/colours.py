@@ -9,46 +9,42 @@ the listener learnt keep their own vectors, so the generator's shades never come
 
 Names that sit between two palette colours go to the one most people would pick for an
 object of that colour: teal and turquoise to blue, beige and khaki to brown, coral and
-peach to orange, magenta and fuchsia to pink.
+peach to orange, magenta and fuchsia to pink. Names that are also materials, finishes or
+things in a box ("aluminium", "wine", "milk", "pine", "stone", "metallic") are left out:
+in "the aluminium can" or "the wine bottle" they say what the object is, not its colour.
 """
 
 from __future__ import annotations
 
 _BY_COLOUR: dict[str, tuple[str, ...]] = {
-    "red": ("crimson", "scarlet", "vermilion", "vermillion", "ruby", "cherry", "maroon",
-            "burgundy", "wine", "claret", "cardinal", "carmine", "cerise", "blood",
-            "tomato", "firebrick", "oxblood", "garnet", "raspberry", "strawberry",
-            "reddish", "redish", "rouge", "poppy"),
-    "orange": ("tangerine", "amber", "apricot", "peach", "peachy", "coral", "pumpkin",
-               "carrot", "copper", "coppery", "marigold", "mandarin", "persimmon",
-               "orangey", "orangy", "orangish", "clementine", "papaya"),
-    "yellow": ("gold", "golden", "lemon", "lemony", "canary", "mustard", "saffron",
-               "butter", "buttery", "buttercup", "sunflower", "banana", "blonde", "blond",
-               "straw", "ochre", "ocher", "yellowish", "yellowy", "daffodil", "honey"),
-    "green": ("emerald", "jade", "lime", "olive", "mint", "minty", "sage", "forest",
-              "chartreuse", "pistachio", "avocado", "moss", "mossy", "seafoam", "pine",
-              "greenish", "greeny", "leafy", "grassy", "basil", "fern", "shamrock"),
-    "blue": ("navy", "azure", "cobalt", "sapphire", "cerulean", "cyan", "aqua",
-             "turquoise", "teal", "indigo", "ultramarine", "denim", "sky", "cornflower",
-             "royal", "periwinkle", "bluish", "blueish", "bluey", "prussian"),
-    "purple": ("violet", "lilac", "lavender", "mauve", "plum", "orchid", "amethyst",
-               "grape", "aubergine", "eggplant", "mulberry", "heliotrope", "purplish",
-               "purpley", "byzantium", "wisteria"),
-    "pink": ("rose", "rosy", "salmon", "blush", "fuchsia", "magenta", "bubblegum",
-             "flamingo", "pinkish", "pinky", "carnation", "watermelon"),
-    "brown": ("chocolate", "chestnut", "tan", "beige", "caramel", "coffee", "mocha",
-              "espresso", "cinnamon", "mahogany", "walnut", "hazel", "umber", "sienna",
-              "bronze", "rust", "rusty", "khaki", "camel", "taupe", "cocoa", "russet",
-              "tawny", "auburn", "sepia", "toffee", "brownish", "chocolatey", "nutmeg"),
-    "black": ("jet", "ebony", "onyx", "coal", "charcoal", "inky", "obsidian", "raven",
-              "sable", "blackish", "pitch", "licorice", "liquorice"),
+    "red": ("crimson", "scarlet", "vermilion", "vermillion", "ruby", "cherry", "maroon", "burgundy",
+            "claret", "cardinal", "carmine", "cerise", "firebrick", "oxblood", "garnet", "reddish",
+            "redish", "rouge", "poppy"),
+    "orange": ("tangerine", "amber", "apricot", "peach", "peachy", "coral", "copper", "coppery",
+               "marigold", "persimmon", "orangey", "orangy", "orangish"),
+    "yellow": ("gold", "golden", "lemon", "lemony", "canary", "mustard", "saffron", "buttery",
+               "buttercup", "sunflower", "blonde", "blond", "ochre", "ocher", "yellowish",
+               "yellowy", "daffodil"),
+    "green": ("emerald", "jade", "lime", "olive", "mint", "minty", "sage", "forest", "chartreuse",
+              "moss", "mossy", "seafoam", "greenish", "greeny", "leafy", "grassy", "shamrock"),
+    "blue": ("navy", "azure", "cobalt", "sapphire", "cerulean", "cyan", "aqua", "turquoise", "teal",
+             "indigo", "ultramarine", "denim", "sky", "cornflower", "royal", "periwinkle", "bluish",
+             "blueish", "bluey", "prussian"),
+    "purple": ("violet", "lilac", "lavender", "mauve", "plum", "orchid", "amethyst", "grape",
+               "aubergine", "eggplant", "mulberry", "heliotrope", "purplish", "purpley",
+               "byzantium", "wisteria"),
+    "pink": ("rose", "rosy", "salmon", "blush", "fuchsia", "magenta", "bubblegum", "flamingo",
+             "pinkish", "pinky", "carnation"),
+    "brown": ("chocolate", "chestnut", "tan", "beige", "caramel", "mocha", "cinnamon", "mahogany",
+              "walnut", "hazel", "umber", "sienna", "bronze", "rust", "rusty", "khaki", "camel",
+              "taupe", "russet", "tawny", "auburn", "sepia", "toffee", "brownish", "chocolatey",
+              "nutmeg"),
+    "black": ("jet", "ebony", "onyx", "charcoal", "inky", "obsidian", "raven", "sable", "blackish",
+              "pitch"),
     "white": ("ivory", "cream", "creamy", "pearl", "pearly", "snow", "snowy", "alabaster",
-              "eggshell", "ecru", "bone", "chalk", "chalky", "milk", "milky", "vanilla",
-              "linen", "porcelain", "whitish", "offwhite", "coconut"),
-    "gray": ("grey", "slate", "silver", "silvery", "ash", "ashen", "ashy", "pewter",
-             "gunmetal", "graphite", "steel", "steely", "smoke", "smoky", "smokey",
-             "stone", "dove", "platinum", "concrete", "cement", "grayish", "greyish",
-             "metallic", "chrome", "nickel", "aluminium", "aluminum"),
+              "eggshell", "ecru", "milky", "whitish", "offwhite"),
+    "gray": ("grey", "slate", "silver", "silvery", "ashen", "ashy", "pewter", "gunmetal",
+             "graphite", "steel", "steely", "smoky", "smokey", "platinum", "grayish", "greyish"),
 }
 
 COLOUR_NAMES: dict[str, str] = {

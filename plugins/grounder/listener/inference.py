@@ -76,9 +76,10 @@ class LoadedListener:
     _seen: _Seen | None = field(default=None, repr=False)
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, colour_names: bool = False) -> LoadedListener:
+    def from_checkpoint(cls, path: str | Path, colour_names: bool = True) -> LoadedListener:
         """`colour_names`: read a colour name it never learnt as its palette colour's
-        word (colours.py); off, the words are read exactly as in training."""
+        word (colours.py), as the plugin does by default; off, the words are read exactly
+        as in training."""
         data = read_checkpoint(path, "listener", CHECKPOINT_FORMAT)
         model = Listener(ListenerConfig(**data["config"]))
         model.load_state_dict(data["model"])
