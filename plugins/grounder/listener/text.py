@@ -2,7 +2,7 @@
 
 Every word gets two kinds of ids: its own (words seen fewer than `min_count` times in
 training become UNK) and the hashed character trigrams of `<word>`. The trigrams give a
-misspelt or never-seen word ("yelow", "crimsonish") most of the vector of the words it
+misspelt or never-seen word ("yelow", "squishy") most of the vector of the words it
 resembles, where a word id alone would have nothing but UNK.
 """
 
