@@ -256,8 +256,8 @@ def test_train_command_refuses_a_folder_without_scenes(tmp_path: Path) -> None:
 
 
 def test_a_colour_name_never_learnt_reads_as_the_palette_colour_it_means() -> None:
-    vocab = Vocabulary.build(["the red can", "the red box", "the maroon can"] * 2,
-                             aliases=colour_alias)
+    learnt = Vocabulary.build(["the red can", "the red box", "the maroon can"] * 2).words
+    vocab = Vocabulary(learnt, aliases=colour_alias)
     assert torch.equal(vocab.encode(["the crimson can"])[0], vocab.encode(["the red can"])[0])
     assert torch.equal(vocab.encode(["crimsonish"])[1], vocab.encode(["red"])[1])
     # a word it learnt keeps its own id, even one the table knows

@@ -56,9 +56,9 @@ class Teachers:
         self.members: list[LoadedListener] = []
         for path in paths:
             try:
-                # as the plugin reads by default: a teacher trained on fewer words
-                # reads a newer shade as its palette colour, not as UNK
-                self.members.append(LoadedListener.from_checkpoint(path, colour_names=True))
+                # read as the plugin reads them (colour names on), so the student learns
+                # the scores the ensemble gives at inference
+                self.members.append(LoadedListener.from_checkpoint(path))
             except (OSError, RuntimeError, KeyError, ValueError) as exc:
                 raise TrainingError(f"--teacher {path}: {exc}") from exc
 

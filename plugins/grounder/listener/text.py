@@ -40,7 +40,7 @@ def word_ngrams(word: str) -> list[int]:
 class Vocabulary:
     words: list[str]  # index = id; 0 is <pad>, 1 is <unk>
     # A word not learnt, read as a learnt word that means the same (colours.colour_alias:
-    # "crimson" -> "red"): its id and trigrams. Empty in training, where every word the
+    # "crimson" -> "red"): its id and trigrams. None in training, where every word the
     # batches hold is either learnt or meant to be UNK.
     aliases: Callable[[str], str | None] | None = field(default=None, compare=False)
 
@@ -51,23 +51,20 @@ class Vocabulary:
     def _word(self, word: str) -> tuple[int, list[int]]:
         known = self._cache.get(word)
         if known is None:
-            if word not in self.index and self.aliases is not None:
-                meant = self.aliases(word)
-                if meant is not None and meant in self.index:
-                    known = self._word(meant)
-                    self._cache[word] = known
-                    return known
-            grams = word_ngrams(word)
-            known = (self.index.get(word, UNK), grams + [0] * (MAX_NGRAMS - len(grams)))
+            meant = self.aliases(word) if self.aliases and word not in self.index else None
+            if meant is not None and meant in self.index:
+                known = self._word(meant)
+            else:
+                grams = word_ngrams(word)
+                known = (self.index.get(word, UNK), grams + [0] * (MAX_NGRAMS - len(grams)))
             self._cache[word] = known
         return known
 
     @classmethod
-    def build(cls, sentences: Iterable[str], min_count: int = 2,
-              aliases: Callable[[str], str | None] | None = None) -> Vocabulary:
+    def build(cls, sentences: Iterable[str], min_count: int = 2) -> Vocabulary:
         counts = Counter(w for s in sentences for w in tokenize(s))
         kept = sorted(w for w, c in counts.items() if c >= min_count)
-        return cls(["<pad>", "<unk>", *kept], aliases)
+        return cls(["<pad>", "<unk>", *kept])
 
     def __len__(self) -> int:
         return len(self.words)
