@@ -5,7 +5,7 @@ robot_id: sim-1
 plugins:
   robot: pybullet                 # a name ...
   planner: {name: ompl, options: {planning_time_s: 1.0}}   # ... or a name with options
-dialogue: {max_clarifications: 2, object_margin: 0.1, box_margin: 0.1}
+dialogue: {max_clarifications: 2, object_margin: 0.05, box_margin: 0.1}
 task: {pick_retries: 1, pressure_threshold_kpa: -30.0, seal_timeout_s: 1.0}
 bus: {enabled: true, mode: peer, listen: [tcp/127.0.0.1:7557], multicast_scouting: false}
 ```
@@ -37,9 +37,11 @@ class PluginChoice:
 @dataclass(frozen=True)
 class DialogueConfig:
     max_clarifications: int = 2
-    # The grounder's training margin (the paper's m = 0.1): candidates scoring within it
-    # of the best are indistinguishable, so the robot asks.
-    object_margin: float = 0.1
+    # Candidates scoring within it of the best are indistinguishable, so the robot asks.
+    # Half the listener's training margin (m = 0.1), as config/default.yaml sets it: the
+    # default grounder's value also where a file has no `dialogue` section (the lexical
+    # grounder's files set 0.1, its full margin).
+    object_margin: float = 0.05
     box_margin: float = 0.1
     answer_timeout_s: float = 60.0  # how long `serve` waits for a reply on the bus
 

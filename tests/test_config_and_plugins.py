@@ -167,3 +167,12 @@ def test_invalid_yaml_names_the_line(tmp_path: Path) -> None:
     path.write_text("plugins:\n  robot: [pybullet\n")
     with pytest.raises(ConfigError, match=r"broken.yaml:3: not valid YAML"):
         load_config(path)
+
+
+def test_a_file_without_a_dialogue_section_asks_as_the_default_file_does() -> None:
+    """Leaving `dialogue:` out must not change when the default grounder asks: the code's
+    defaults are config/default.yaml's."""
+    raw = default_raw()
+    raw.pop("dialogue")
+    assert parse_config(raw, "short.yaml").dialogue == parse_config(
+        default_raw(), "default.yaml").dialogue

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +15,7 @@ from orchestrator.types import BOX_CODES
 from plugins.robot.pybullet import PyBulletRobot
 from plugins.robot.pybullet.workcell import BinLayout
 from training.generate import generate, image_boxes
-from training.instructions import ORDINALS
+from training.instructions import ORDINALS, SHAPE_AFTER, SHAPE_BEFORE
 from training.scenes import is_zeroshot, sample_scene
 
 SIZE = 256  # small images keep the tests quick; the layout of the files is the same
@@ -159,6 +160,47 @@ def test_position_relation_and_ordinal_words_are_true_of_the_settled_scene(data:
                         assert word in text or (fact["rank"] == 1 and extreme in text)
                     checked["ordinal"] += 1
     assert all(n > 0 for n in checked.values()), checked
+
+
+def test_shape_words_are_true_of_the_settled_objects(data: Path):
+    """"the long box", "the bottle lying on its side": checked against the object's own
+    sides and how its body is turned as it settled, which the file records."""
+    checked = 0
+    for _, record in _scenes(data, "train") + _scenes(data, "zeroshot"):
+        objects = {o["id"]: o for o in record["objects"]}
+        for meta in record["instructions"]:
+            for fact in meta["facts"]:
+                if fact["type"] != "shape":
+                    continue
+                target = objects[meta["target"]]
+                order = sorted(range(3), key=lambda i: -target["sides"][i])
+                first, second, third = (target["sides"][i] for i in order)
+                long_up = target["axis_up"][order[0]]
+                thin_up = target["axis_up"][order[2]]
+                # and the settled bounding box's height agrees with the turn read
+                lo, hi = target["aabb"]
+                height = hi[2] - lo[2]
+                shape = fact["shape"]
+                if shape == "upright":  # the long axis within about 25 degrees of vertical
+                    assert first >= 1.6 * second and long_up >= 0.9, meta["text"]
+                    assert height >= 0.85 * first, meta["text"]
+                elif shape == "long":
+                    assert first >= 2.0 * second and long_up <= 0.5, meta["text"]
+                    assert height <= 0.5 * first + second, meta["text"]
+                elif shape == "lying":  # a rod on its side, never a box on its largest face
+                    assert long_up <= 0.34 and third >= 0.5 * second, meta["text"]
+                    assert target["shape"] != "box" or thin_up <= 0.34, meta["text"]
+                    assert height <= 0.34 * first + second, meta["text"]
+                else:
+                    assert third <= 0.3 * second and thin_up >= 0.9, meta["text"]
+                    assert height <= third + 0.45 * second, meta["text"]
+                if meta["noise"] is None:
+                    words_said = re.findall(r"[a-z']+", meta["text"].lower())
+                    text = " " + " ".join(words_said) + " "
+                    words = SHAPE_BEFORE[shape] + SHAPE_AFTER[shape]
+                    assert any(f" {w} " in text for w in words), meta["text"]
+                checked += 1
+    assert checked > 0
 
 
 def test_the_generator_never_writes_the_words_kept_for_measuring_unseen_phrasing(data: Path):

@@ -164,6 +164,8 @@ class SceneWriter:
                 "box": t.box, "placed_in": t.spec.box, "material": t.spec.material,
                 "position": [round(v, 4) for v in t.pos],
                 "aabb": [[round(v, 4) for v in t.lo], [round(v, 4) for v in t.hi]],
+                "sides": [round(v, 4) for v in t.sides],
+                "axis_up": [round(v, 4) for v in t.axis_up],
                 "zeroshot": is_zeroshot(t.kind.name, t.spec.shape), "targetable": t.id in targets,
                 **boxes[t.id],
             })

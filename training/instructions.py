@@ -44,6 +44,8 @@ class Thing:
     u: float  # in its box, -0.5 (left) .. 0.5 (right)
     v: float  # in its box, -0.5 (bottom) .. 0.5 (top)
     visible: int  # pixels in the camera image
+    sides: tuple[float, float, float] = (0.0, 0.0, 0.0)  # along the body's own x, y, z
+    axis_up: tuple[float, float, float] = (0.0, 0.0, 1.0)  # |cos| of each to vertical
 
     @property
     def colors(self) -> tuple[str, ...] | None:
@@ -69,9 +71,14 @@ def observe_scene(robot: Any, kinds: dict[str, str], labels: np.ndarray,
             cx, cy = layout.center(state.box)
             u = (state.position[0] - cx) / layout.inner_x
             v = (state.position[1] - cy) / layout.inner_y
+        _, orn = p.getBasePositionAndOrientation(obj.body, physicsClientId=robot.client)
+        # row z of the rotation matrix: each body axis's vertical component
+        z_row = p.getMatrixFromQuaternion(orn)[6:9]
         things.append(Thing(state.id, KIND_BY_NAME[kinds[state.id]], obj.spec, state.box,
                             state.position, tuple(lo), tuple(hi), u, v,
-                            visible.get(state.id, 0)))
+                            visible.get(state.id, 0),
+                            tuple(2.0 * h for h in obj.half_extents),
+                            tuple(abs(c) for c in z_row)))
     return things
 
 
@@ -153,6 +160,22 @@ RELATION_PHRASES = {
 ORDINALS = ("first", "second", "third", "fourth", "fifth")
 BIG = ("big", "large", "bigger", "larger", "huge")
 SMALL = ("small", "little", "smaller", "tiny")
+# What an object's shape and pose look like from above: before the noun ("the long
+# box") or after it ("the bottle lying on its side").
+SHAPE_BEFORE = {
+    "long": ("long", "long", "long", "elongated", "longish", "long thin"),
+    "flat": ("flat", "flat", "flat", "thin", "flattish"),
+    "upright": ("upright", "upright", "standing"),
+    "lying": (),
+}
+SHAPE_AFTER = {
+    "long": (),
+    "flat": ("lying flat",),
+    "upright": ("standing up", "that's standing up", "standing on its end", "standing upright",
+                "that stands upright"),
+    "lying": ("lying down", "lying on its side", "on its side", "that's lying down",
+              "tipped over", "knocked over", "lying sideways"),
+}
 
 VERBS_PUT = ("put", "place", "drop", "toss", "throw", "stick", "chuck", "set", "pop", "dump",
              "lay", "stow", "plop", "stash", "deposit", "pack")
@@ -177,8 +200,8 @@ QWERTY_NEAR = {c: n for c, n in zip("qwertyuiopasdfghjklzxcvbnm",
 
 @dataclass(frozen=True)
 class Pred:
-    """One thing a description says: kind is noun | color | pair | box | region | relation
-    | ordinal | size."""
+    """One thing a description says: kind is noun | color | pair | shape | box | region |
+    relation | ordinal | size."""
 
     kind: str
     value: Any = None
@@ -226,6 +249,43 @@ def relation_holds(rel: str, t: Thing, a: Thing, strict: bool) -> bool:
     raise ValueError(f"unknown relation '{rel}'")
 
 
+def _pose(t: Thing) -> tuple[float, float, float, float, float]:
+    """The object's sides longest first, and how upright its longest and its thinnest
+    axis stand (|cos| of the angle to vertical: 1 straight up, 0 flat)."""
+    order = sorted(range(3), key=lambda i: -t.sides[i])
+    first, second, third = (t.sides[i] for i in order)
+    return first, second, third, t.axis_up[order[0]], t.axis_up[order[2]]
+
+
+def shape_holds(shape: str, t: Thing, strict: bool) -> bool:
+    """Whether `t` is long / flat / upright / lying (strict: clearly; else: arguably),
+    from its own sides and how its body is turned as it settled. A mesh's sides are its
+    bounding box, which says nothing exact about its shape: never clearly any of these.
+    Every strict rule implies its loose one, so uniqueness claims stay sound."""
+    if t.spec.shape == "sphere":
+        return False
+    exact = t.spec.shape in ("box", "cylinder") and bool(t.spec.size)
+    if strict and not exact:
+        return False
+    first, second, third, long_up, thin_up = _pose(t)
+    stretch = first / max(second, 1e-6)
+    if shape == "long":
+        return stretch >= (2.0 if strict else 1.5) and long_up <= (0.5 if strict else 0.7)
+    if shape == "upright":
+        return stretch >= (1.6 if strict else 1.3) and long_up >= (0.9 if strict else 0.77)
+    if shape == "lying":
+        # a rod on its side, which could stand; a box resting on its largest face is in
+        # its normal pose, so clearly lying only on a side face
+        rod = third >= (0.5 if strict else 0.35) * second
+        on_side = t.spec.shape != "box" or thin_up <= 0.34
+        return (rod and stretch >= (1.6 if strict else 1.3)
+                and long_up <= (0.34 if strict else 0.5) and (on_side or not strict))
+    if shape == "flat":
+        thin = third <= (0.3 if strict else 0.45) * second
+        return thin and thin_up >= (0.9 if strict else 0.77)
+    raise ValueError(f"unknown shape word '{shape}'")
+
+
 class Scene:
     """The settled things, with the predicate logic over them."""
 
@@ -247,6 +307,8 @@ class Scene:
                 return not strict
             hits = [c in t.colors for c in pred.value]
             return all(hits) and len(t.colors) == 2 if strict else any(hits)
+        if k == "shape":
+            return shape_holds(pred.value, t, strict)
         if k == "box":
             return t.box == pred.value
         if k == "region":
@@ -343,6 +405,11 @@ def _relation_preds(scene: Scene, t: Thing, rng: Rng) -> list[Pred]:
     return out
 
 
+def _shape_pred(t: Thing, rng: Rng) -> Pred | None:
+    shapes = [q for q in SHAPE_BEFORE if shape_holds(q, t, True)]
+    return Pred("shape", str(rng.choice(shapes))) if shapes else None
+
+
 def _region_pred(t: Thing, rng: Rng) -> Pred | None:
     names = [r for r, (strict, _) in REGIONS.items() if strict(t.u, t.v)]
     return Pred("region", str(rng.choice(names))) if names else None
@@ -356,6 +423,9 @@ def _refiners(scene: Scene, t: Thing, rng: Rng) -> list[Pred]:
         refs.append(colour)
     if t.box is not None:
         refs.append(Pred("box", t.box))
+    shape = _shape_pred(t, rng)
+    if shape is not None and rng.random() < 0.6:
+        refs.append(shape)
     region = _region_pred(t, rng)
     relations = _relation_preds(scene, t, rng)[:1]
     order = rng.permutation(len(refs))
@@ -427,6 +497,12 @@ def describe_unique(scene: Scene, t: Thing, rng: Rng) -> Description | None:
             if done is None:
                 continue
             preds = done
+        shape = _shape_pred(t, rng)
+        # not after an ordinal or size word: those were counted in the group without it
+        if (shape is not None and rng.random() < 0.3
+                and all(q.kind not in ("shape", "ordinal", "size") for q in preds)
+                and _unique_after(scene, [*preds, shape], t)):
+            preds = [*preds, shape]  # a shape stands out, so people mention it anyway
         return Description(preds, [t.id])
     return None
 
@@ -538,6 +614,17 @@ def noun_phrase(preds: list[Pred], rng: Rng, determiner: bool = True) -> str:
     if colour_word and not size_word and rng.random() < 0.12 and not trailing_colour:
         adjectives = []
         post = f" that is {colour_word}" if rng.random() < 0.5 else f", the {colour_word} one"
+    shape = by.get("shape")
+    if shape is not None:
+        before, after = SHAPE_BEFORE[shape.value], SHAPE_AFTER[shape.value]
+        if before and (not after or rng.random() < 0.6):
+            # after the size word and before the colour, mostly ("the big long red box")
+            at = 1 if adjectives and adjectives[0] == size_word else 0
+            if rng.random() < 0.3:
+                at = int(rng.integers(len(adjectives) + 1))
+            adjectives.insert(at, str(rng.choice(before)))
+        else:
+            post = f" {rng.choice(after)}{post}"
     head = " ".join([*adjectives, noun])
     if ordinal is not None:
         rank, side = ordinal.value
@@ -663,6 +750,8 @@ def facts_of(scene: Scene, preds: list[Pred], target: str) -> list[dict[str, Any
         elif q.kind in ("color", "pair"):
             out.append({"type": "color", "colors": list(q.value) if q.kind == "pair"
                         else [q.value]})
+        elif q.kind == "shape":
+            out.append({"type": "shape", "shape": q.value})
         elif q.kind == "box":
             out.append({"type": "box", "box": q.value})
         elif q.kind == "region":

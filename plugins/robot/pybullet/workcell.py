@@ -166,6 +166,7 @@ class SceneObject:
     spec: ObjectSpec
     body: int
     mass: float
+    half_extents: tuple[float, float, float] = (0.0, 0.0, 0.0)  # in the body frame
 
     @property
     def id(self) -> str:
@@ -361,7 +362,7 @@ class Workcell:
             spinningFriction=0.002, physicsClientId=cid,
         )
         p.setCollisionFilterGroupMask(body, -1, SCENE_GROUP, ALL_GROUPS, physicsClientId=cid)
-        obj = SceneObject(spec, body, mass)
+        obj = SceneObject(spec, body, mass, tuple(shape.half_extents))
         self.objects.append(obj)
         self._by_body[body] = obj
         self.settle(0.5, speed=0.03, spin=0.3)
