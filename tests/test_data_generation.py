@@ -177,23 +177,22 @@ def test_shape_words_are_true_of_the_settled_objects(data: Path):
                 first, second, third = (target["sides"][i] for i in order)
                 long_up = target["axis_up"][order[0]]
                 thin_up = target["axis_up"][order[2]]
-                # and the settled bounding box's height agrees with the turn read
+                # the recorded turn is the body's: the physics engine's own bounding box
+                # of the settled body is exactly as tall as those sides turned that way
                 lo, hi = target["aabb"]
-                height = hi[2] - lo[2]
+                turned = sum(s * u for s, u in zip(target["sides"], target["axis_up"],
+                                                   strict=True))
+                assert abs((hi[2] - lo[2]) - turned) < 2e-3, meta["text"]
                 shape = fact["shape"]
                 if shape == "upright":  # the long axis within about 25 degrees of vertical
                     assert first >= 1.6 * second and long_up >= 0.9, meta["text"]
-                    assert height >= 0.85 * first, meta["text"]
                 elif shape == "long":
                     assert first >= 2.0 * second and long_up <= 0.5, meta["text"]
-                    assert height <= 0.5 * first + second, meta["text"]
                 elif shape == "lying":  # a rod on its side, never a box on its largest face
                     assert long_up <= 0.34 and third >= 0.5 * second, meta["text"]
                     assert target["shape"] != "box" or thin_up <= 0.34, meta["text"]
-                    assert height <= 0.34 * first + second, meta["text"]
                 else:
                     assert third <= 0.3 * second and thin_up >= 0.9, meta["text"]
-                    assert height <= third + 0.45 * second, meta["text"]
                 if meta["noise"] is None:
                     words_said = re.findall(r"[a-z']+", meta["text"].lower())
                     text = " " + " ".join(words_said) + " "

@@ -11,7 +11,7 @@ from typing import Any
 import pytest
 
 from orchestrator.app import Runner, scenario_instructions
-from orchestrator.config import DialogueConfig, PluginChoice, load_config
+from orchestrator.config import PluginChoice, load_config
 from orchestrator.context import Inbox, Instruction
 from orchestrator.hookspecs import hookimpl
 from orchestrator.machine import WORKING
@@ -115,7 +115,7 @@ def test_retries_are_configurable() -> None:
 
 
 def test_still_ambiguous_after_the_last_clarification_gives_up_and_says_so() -> None:
-    cfg = config(dialogue=DialogueConfig(max_clarifications=1))
+    cfg = config(dialogue=dataclasses.replace(load_config(BASELINE).dialogue, max_clarifications=1))
     vague = Instruction(
         Utterance("move the green box to the top right bin"),
         [Utterance("the green one"), Utterance("green")],

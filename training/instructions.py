@@ -72,13 +72,13 @@ def observe_scene(robot: Any, kinds: dict[str, str], labels: np.ndarray,
             u = (state.position[0] - cx) / layout.inner_x
             v = (state.position[1] - cy) / layout.inner_y
         _, orn = p.getBasePositionAndOrientation(obj.body, physicsClientId=robot.client)
-        # row z of the rotation matrix: each body axis's vertical component
-        z_row = p.getMatrixFromQuaternion(orn)[6:9]
+        # row z of the (row-major) rotation matrix: each body axis's vertical component
+        ux, uy, uz = p.getMatrixFromQuaternion(orn)[6:9]
+        hx, hy, hz = obj.half_extents
         things.append(Thing(state.id, KIND_BY_NAME[kinds[state.id]], obj.spec, state.box,
                             state.position, tuple(lo), tuple(hi), u, v,
-                            visible.get(state.id, 0),
-                            tuple(2.0 * h for h in obj.half_extents),
-                            tuple(abs(c) for c in z_row)))
+                            visible.get(state.id, 0), (2.0 * hx, 2.0 * hy, 2.0 * hz),
+                            (abs(ux), abs(uy), abs(uz))))
     return things
 
 

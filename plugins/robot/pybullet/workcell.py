@@ -362,7 +362,8 @@ class Workcell:
             spinningFriction=0.002, physicsClientId=cid,
         )
         p.setCollisionFilterGroupMask(body, -1, SCENE_GROUP, ALL_GROUPS, physicsClientId=cid)
-        obj = SceneObject(spec, body, mass, tuple(shape.half_extents))
+        hx, hy, hz = shape.half_extents
+        obj = SceneObject(spec, body, mass, (float(hx), float(hy), float(hz)))
         self.objects.append(obj)
         self._by_body[body] = obj
         self.settle(0.5, speed=0.03, spin=0.3)
