@@ -44,8 +44,8 @@ class Thing:
     u: float  # in its box, -0.5 (left) .. 0.5 (right)
     v: float  # in its box, -0.5 (bottom) .. 0.5 (top)
     visible: int  # pixels in the camera image
-    sides: tuple[float, float, float] = (0.0, 0.0, 0.0)  # along the body's own x, y, z
-    axis_up: tuple[float, float, float] = (0.0, 0.0, 1.0)  # |cos| of each to vertical
+    sides: tuple[float, float, float]  # its extent along the body's own x, y, z
+    axis_up: tuple[float, float, float]  # |cos| of each of those axes to vertical
 
     @property
     def colors(self) -> tuple[str, ...] | None:
@@ -276,10 +276,10 @@ def shape_holds(shape: str, t: Thing, strict: bool) -> bool:
     if shape == "lying":
         # a rod on its side, which could stand; a box resting on its largest face is in
         # its normal pose, so clearly lying only on a side face
+        if strict and t.spec.shape == "box" and thin_up > 0.34:
+            return False
         rod = third >= (0.5 if strict else 0.35) * second
-        on_side = t.spec.shape != "box" or thin_up <= 0.34
-        return (rod and stretch >= (1.6 if strict else 1.3)
-                and long_up <= (0.34 if strict else 0.5) and (on_side or not strict))
+        return rod and stretch >= (1.6 if strict else 1.3) and long_up <= (0.34 if strict else 0.5)
     if shape == "flat":
         thin = third <= (0.3 if strict else 0.45) * second
         return thin and thin_up >= (0.9 if strict else 0.77)

@@ -166,7 +166,7 @@ class SceneObject:
     spec: ObjectSpec
     body: int
     mass: float
-    half_extents: tuple[float, float, float] = (0.0, 0.0, 0.0)  # in the body frame
+    half_extents: tuple[float, float, float]  # in the body frame, as built
 
     @property
     def id(self) -> str:
