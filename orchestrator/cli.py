@@ -168,6 +168,9 @@ def build_parser() -> argparse.ArgumentParser:
     det.add_argument("--init", metavar="CHECKPOINT",
                      help="start from this detector's weights (a new run, e.g. at another "
                      "--image-size; its input channels are kept)")
+    det.add_argument("--iou-targets", action="store_true",
+                     help="objectness learns how well each box fits its object (its IoU), "
+                     "so the better-placed of two boxes on one object ranks first")
     det.set_defaults(func=cmd_train_detector)
     gr = train_sub.add_parser("grounder", help="the listener grounder (docs/grounder.md)")
     _training_arguments(gr, "models/grounder.pt", 30, "figures")
@@ -497,7 +500,8 @@ def cmd_train_detector(args: argparse.Namespace) -> int:
                                 batch_size=args.batch_size, image_size=args.image_size,
                                 seed=args.seed, resume=args.resume,
                                 max_minutes=args.max_minutes, depth=args.depth,
-                                lr=args.lr, init=args.init, progress=not args.quiet))
+                                lr=args.lr, init=args.init, iou_targets=args.iou_targets,
+                                progress=not args.quiet))
     print(f"saypick: {args.out}: {result['epoch']} epochs trained")
     return EXIT_OK
 

@@ -42,6 +42,7 @@ from plugins.detector.ssd.train import (
     TrainOptions,
     augment,
     batch_targets,
+    box_quality,
     detection_loss,
     load_scenes,
     match_anchors,
@@ -84,6 +85,39 @@ def test_loss_falls_when_overfitting_a_fixed_batch(data_root: Path) -> None:
         optimizer.step()
         losses.append(float(loss.detach()))
     assert losses[-1] < 0.5 * losses[0], losses
+
+
+def test_iou_targets_rank_the_better_placed_of_two_boxes_first() -> None:
+    """Trained with IoU targets, of two foreground anchors on one object the one whose
+    box fits it better scores higher; trained with 1 as the target, both saturate."""
+    config = DetectorConfig(image_size=SMALL)
+    anchor_cxcywh = anchors(config)
+    # a square object just where a square anchor sits: its 2:1 and 1:2 siblings match too
+    square = torch.nonzero((anchor_cxcywh[:, 2] == anchor_cxcywh[:, 3])
+                           & (anchor_cxcywh[:, 2] > 0.1)).ravel()[5]
+    truth = cxcywh_to_xyxy(anchor_cxcywh[square])[None]
+    labels, targets = match_anchors(cxcywh_to_xyxy(anchor_cxcywh), anchor_cxcywh, truth)
+    good, bad = torch.nonzero(labels == 1).ravel()[:2]
+    offsets = targets.clone()
+    offsets[bad, 0] += 2.5  # its box slides sideways off the object
+    quality = box_quality(offsets[None], targets[None], anchor_cxcywh)[0]
+    assert quality[good] == pytest.approx(1.0, abs=1e-5)
+    assert 0.2 < quality[bad] < 0.8
+    scores = {}
+    for soft in (True, False):
+        logits = torch.zeros(1, len(labels), 2, requires_grad=True)
+        optimizer = torch.optim.Adam([logits], lr=0.1)
+        for _ in range(200):
+            loss, _, _ = detection_loss(offsets[None], logits, labels[None], targets[None],
+                                        quality[None] if soft else None)
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+        object_score = torch.softmax(logits.detach()[0], -1)[:, 1]
+        scores[soft] = (float(object_score[good]), float(object_score[bad]))
+    assert scores[True][0] > 0.95 and scores[True][0] - scores[True][1] > 0.2
+    assert scores[True][1] == pytest.approx(float(quality[bad]), abs=0.05)
+    assert min(scores[False]) > 0.95
 
 
 def test_every_box_gets_a_foreground_anchor_even_a_tiny_one() -> None:
@@ -310,6 +344,18 @@ def test_train_command_takes_depth_on_by_default() -> None:
     parser = cli.build_parser()
     assert parser.parse_args(["train", "detector"]).depth is True
     assert parser.parse_args(["train", "detector", "--no-depth"]).depth is False
+
+
+def test_train_command_trains_with_iou_targets_and_records_it(data_root: Path,
+                                                              tmp_path: Path) -> None:
+    out = tmp_path / "iou.pt"
+    code = cli.main(["train", "detector", "--data", str(data_root), "--out", str(out),
+                     "--epochs", "1", "--batch-size", "3", "--image-size", str(SMALL),
+                     "--iou-targets", "--quiet"])
+    assert code == 0
+    saved = torch.load(out, map_location="cpu", weights_only=False)
+    assert saved["options"]["iou_targets"] is True
+    assert np.isfinite(saved["history"][0]["loss"])
 
 
 def test_nms_keeps_the_best_of_overlapping_boxes() -> None:

@@ -9,7 +9,9 @@ find.
 Anchors are matched to boxes by IoU (>= 0.5 foreground, < 0.4 background, in between
 ignored; every box also takes its best anchor); the loss is smooth-L1 on the
 foreground anchors' offsets plus cross-entropy on foreground and the hardest background
-anchors (3 per foreground one), both per foreground anchor. Augmentation: flips and
+anchors (3 per foreground one), both per foreground anchor; with `iou_targets` a
+foreground anchor's objectness target is the IoU of its own predicted box with its
+object instead of 1. Augmentation: flips and
 transposition with their boxes (the height channel too), colour and lighting jitter and
 sensor noise (RGB only; the height channel gets a little noise of its own). Everything
 random is seeded by (seed, epoch), so a resumed run draws what an unbroken one would.
@@ -52,6 +54,7 @@ from plugins.detector.ssd.model import (
     anchors,
     box_iou,
     cxcywh_to_xyxy,
+    decode,
     encode,
     xyxy_to_cxcywh,
 )
@@ -82,6 +85,9 @@ class TrainOptions:
     # start from this detector's weights: a new run (epochs, schedule and optimizer
     # afresh), at --image-size, which may differ (anchors are fractions of the side)
     init: str | None = None
+    # objectness learns how well each foreground anchor's own box fits its object (the
+    # IoU as a soft target), so of two boxes on one object the better-placed ranks first
+    iou_targets: bool = False
 
 
 # --- data ---------------------------------------------------------------------------
@@ -216,13 +222,36 @@ def match_anchors(anchor_xyxy: torch.Tensor, anchor_cxcywh: torch.Tensor,
     return labels, targets
 
 
+def box_quality(offsets: torch.Tensor, targets: torch.Tensor,
+                anchor_cxcywh: torch.Tensor) -> torch.Tensor:
+    """Per anchor (B, A), the IoU of the box it predicts with the box it was matched to
+    (meaningful on foreground anchors only), without gradient."""
+    with torch.no_grad():
+        predicted = cxcywh_to_xyxy(decode(offsets.detach().float(), anchor_cxcywh))
+        truth = cxcywh_to_xyxy(decode(targets, anchor_cxcywh))
+        lt = torch.maximum(predicted[..., :2], truth[..., :2])
+        rb = torch.minimum(predicted[..., 2:], truth[..., 2:])
+        inter = (rb - lt).clamp(min=0).prod(-1)
+        area = ((predicted[..., 2:] - predicted[..., :2]).clamp(min=0).prod(-1)
+                + (truth[..., 2:] - truth[..., :2]).clamp(min=0).prod(-1))
+        return inter / (area - inter).clamp(min=1e-12)
+
+
 def detection_loss(offsets: torch.Tensor, logits: torch.Tensor, labels: torch.Tensor,
-                   targets: torch.Tensor) -> tuple[torch.Tensor, float, float]:
-    """Smooth-L1 + hard-negative-mined cross-entropy, per foreground anchor of the batch."""
+                   targets: torch.Tensor, quality: torch.Tensor | None = None
+                   ) -> tuple[torch.Tensor, float, float]:
+    """Smooth-L1 + hard-negative-mined cross-entropy, per foreground anchor of the batch.
+    With `quality` (box_quality), a foreground anchor's objectness target is that IoU
+    instead of 1."""
     positive = labels == 1
     n_pos = int(positive.sum())
     ce = F.cross_entropy(logits.reshape(-1, 2), labels.clamp(min=0).reshape(-1),
                          reduction="none").view(labels.shape)
+    if quality is not None:
+        log_p = F.log_softmax(logits.float(), -1)
+        q = quality.to(log_p.dtype)
+        soft = -(q * log_p[..., 1] + (1.0 - q) * log_p[..., 0])
+        ce = torch.where(positive, soft, ce)
     with torch.no_grad():
         mining = ce.detach().clone()
         mining[labels != 0] = -1.0  # only background anchors compete to be hard negatives
@@ -407,8 +436,11 @@ def train(options: TrainOptions, log: Any = None) -> dict[str, Any]:
                 group["lr"] = _learning_rate(options, epoch * steps_per_epoch + step,
                                              total_steps)
             offsets, logits = model(images.to(device))
+            targets = targets.to(device)
+            quality = (box_quality(offsets, targets, anchor_cxcywh.to(device))
+                       if options.iou_targets else None)
             loss, box_loss, cls_loss = detection_loss(offsets, logits, labels.to(device),
-                                                      targets.to(device))
+                                                      targets, quality)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
