@@ -1,7 +1,7 @@
-# The default configuration with three listeners read as one (their mean score): a few
-# points better at every figure of the evaluation than the default's one listener, for
-# three times its grounding time, which takes the decision past the 100 ms budget on a
-# 2-core CPU (docs/grounder.md). Everything else as config/default.yaml.
+# The default configuration with three listeners read as one (their mean score): up to
+# two points better than the default's one listener on the evaluation's figures, for
+# three times its grounding time, which takes the decision close to or past the 100 ms
+# budget on a 2-core CPU (docs/grounder.md). Everything else as config/default.yaml.
 robot_id: sim-1
 
 plugins:

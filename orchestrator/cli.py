@@ -170,7 +170,8 @@ def build_parser() -> argparse.ArgumentParser:
                      "--image-size; its input channels are kept)")
     det.add_argument("--iou-targets", action="store_true",
                      help="objectness learns how well each box fits its object (its IoU), "
-                     "so the better-placed of two boxes on one object ranks first")
+                     "meant to rank the better-placed of two boxes on one object first; "
+                     "--resume keeps the checkpoint's choice")
     det.set_defaults(func=cmd_train_detector)
     gr = train_sub.add_parser("grounder", help="the listener grounder (docs/grounder.md)")
     _training_arguments(gr, "models/grounder.pt", 30, "figures")

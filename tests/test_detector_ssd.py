@@ -21,6 +21,7 @@ from orchestrator.errors import PluginError
 from orchestrator.registry import PluginRegistry, Plugins
 from orchestrator.types import CameraFrame, CameraModel, Detection
 from plugins.detector.ssd import SSDObjectnessDetector
+from plugins.detector.ssd import train as train_module
 from plugins.detector.ssd.detect import (
     CHECKPOINT_FORMAT,
     LoadedDetector,
@@ -34,7 +35,9 @@ from plugins.detector.ssd.model import (
     DetectorConfig,
     SSDObjectness,
     anchors,
+    box_iou,
     cxcywh_to_xyxy,
+    decode,
     nms,
 )
 from plugins.detector.ssd.train import (
@@ -102,7 +105,17 @@ def test_iou_targets_rank_the_better_placed_of_two_boxes_first() -> None:
     offsets[bad, 0] += 2.5  # its box slides sideways off the object
     quality = box_quality(offsets[None], targets[None], anchor_cxcywh)[0]
     assert quality[good] == pytest.approx(1.0, abs=1e-5)
-    assert 0.2 < quality[bad] < 0.8
+    slid = cxcywh_to_xyxy(decode(offsets[bad], anchor_cxcywh[bad]))
+    assert float(quality[bad]) == pytest.approx(float(box_iou(slid[None], truth)[0, 0]),
+                                                abs=1e-5)
+    assert 0.3 < quality[bad] < 0.7
+    # only foreground anchors take the soft target: with every IoU 1 the loss is the hard
+    # one, and whatever the other anchors' values, they change nothing
+    logits = torch.randn(1, len(labels), 2, generator=torch.Generator().manual_seed(0))
+    hard, _, _ = detection_loss(offsets[None], logits, labels[None], targets[None])
+    ones = torch.where(labels == 1, 1.0, torch.rand(len(labels)))[None]
+    soft, _, _ = detection_loss(offsets[None], logits, labels[None], targets[None], ones)
+    assert float(soft) == pytest.approx(float(hard), rel=1e-5)
     scores = {}
     for soft in (True, False):
         logits = torch.zeros(1, len(labels), 2, requires_grad=True)
@@ -116,7 +129,7 @@ def test_iou_targets_rank_the_better_placed_of_two_boxes_first() -> None:
         object_score = torch.softmax(logits.detach()[0], -1)[:, 1]
         scores[soft] = (float(object_score[good]), float(object_score[bad]))
     assert scores[True][0] > 0.95 and scores[True][0] - scores[True][1] > 0.2
-    assert scores[True][1] == pytest.approx(float(quality[bad]), abs=0.05)
+    assert 0.3 < scores[True][1] < 0.7  # near its box's IoU
     assert min(scores[False]) > 0.95
 
 
@@ -346,16 +359,30 @@ def test_train_command_takes_depth_on_by_default() -> None:
     assert parser.parse_args(["train", "detector", "--no-depth"]).depth is False
 
 
-def test_train_command_trains_with_iou_targets_and_records_it(data_root: Path,
-                                                              tmp_path: Path) -> None:
+def test_train_command_trains_with_iou_targets_and_resume_keeps_them(
+        data_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    calls = []
+    real = train_module.box_quality
+
+    def counted(*args: torch.Tensor) -> torch.Tensor:
+        calls.append(1)
+        return real(*args)
+
+    monkeypatch.setattr(train_module, "box_quality", counted)
     out = tmp_path / "iou.pt"
-    code = cli.main(["train", "detector", "--data", str(data_root), "--out", str(out),
-                     "--epochs", "1", "--batch-size", "3", "--image-size", str(SMALL),
-                     "--iou-targets", "--quiet"])
-    assert code == 0
+    common = ["train", "detector", "--data", str(data_root), "--out", str(out),
+              "--batch-size", "3", "--image-size", str(SMALL), "--quiet"]
+    assert cli.main([*common, "--epochs", "1", "--iou-targets"]) == 0
+    steps = len(calls)
+    assert steps > 0  # every step's loss used the boxes' IoU
     saved = torch.load(out, map_location="cpu", weights_only=False)
     assert saved["options"]["iou_targets"] is True
     assert np.isfinite(saved["history"][0]["loss"])
+    # resumed without the flag, the run goes on as it started
+    assert cli.main([*common, "--epochs", "2", "--resume"]) == 0
+    assert len(calls) == 2 * steps
+    saved = torch.load(out, map_location="cpu", weights_only=False)
+    assert saved["epoch"] == 2 and saved["options"]["iou_targets"] is True
 
 
 def test_nms_keeps_the_best_of_overlapping_boxes() -> None:

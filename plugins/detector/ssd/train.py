@@ -11,10 +11,10 @@ ignored; every box also takes its best anchor); the loss is smooth-L1 on the
 foreground anchors' offsets plus cross-entropy on foreground and the hardest background
 anchors (3 per foreground one), both per foreground anchor; with `iou_targets` a
 foreground anchor's objectness target is the IoU of its own predicted box with its
-object instead of 1. Augmentation: flips and
-transposition with their boxes (the height channel too), colour and lighting jitter and
-sensor noise (RGB only; the height channel gets a little noise of its own). Everything
-random is seeded by (seed, epoch), so a resumed run draws what an unbroken one would.
+object instead of 1. Augmentation: flips and transposition with their boxes (the height
+channel too), colour and lighting jitter and sensor noise (RGB only; the height channel
+gets a little noise of its own). Everything random is seeded by (seed, epoch), so a
+resumed run draws what an unbroken one would.
 """
 
 from __future__ import annotations
@@ -86,7 +86,8 @@ class TrainOptions:
     # afresh), at --image-size, which may differ (anchors are fractions of the side)
     init: str | None = None
     # objectness learns how well each foreground anchor's own box fits its object (the
-    # IoU as a soft target), so of two boxes on one object the better-placed ranks first
+    # IoU as a soft target), meant to rank the better-placed of two boxes on one object
+    # first; --resume keeps the checkpoint's choice
     iou_targets: bool = False
 
 
@@ -355,6 +356,12 @@ def train(options: TrainOptions, log: Any = None) -> dict[str, Any]:
         if config.image_size != options.image_size:
             say(f"resuming at the checkpoint's image size {config.image_size} "
                 f"(not {options.image_size})")
+        # the objectness target is part of the run: switching it halfway mixes two losses
+        kept = bool((checkpoint.get("options") or {}).get("iou_targets", False))
+        if kept != options.iou_targets:
+            say(f"resuming with the checkpoint's objectness targets "
+                f"({'IoU' if kept else 'hard'}, not {'IoU' if options.iou_targets else 'hard'})")
+            options = replace(options, iou_targets=kept)
     elif options.init:
         start = read_training_checkpoint(options.init, "ssd-objectness", CHECKPOINT_FORMAT,
                                          "--init")
@@ -403,6 +410,7 @@ def train(options: TrainOptions, log: Any = None) -> dict[str, Any]:
         if val_folder.is_dir() and any(val_folder.glob("*.json")) else None
     anchor_cxcywh = anchors(config)
     anchor_xyxy = cxcywh_to_xyxy(anchor_cxcywh)
+    device_anchors = anchor_cxcywh.to(device)  # box_quality decodes beside the network
     steps_per_epoch = math.ceil(len(train_set) / options.batch_size)
     total_steps = steps_per_epoch * options.epochs
     parameters = sum(p.numel() for p in model.parameters())
@@ -437,7 +445,7 @@ def train(options: TrainOptions, log: Any = None) -> dict[str, Any]:
                                              total_steps)
             offsets, logits = model(images.to(device))
             targets = targets.to(device)
-            quality = (box_quality(offsets, targets, anchor_cxcywh.to(device))
+            quality = (box_quality(offsets, targets, device_anchors)
                        if options.iou_targets else None)
             loss, box_loss, cls_loss = detection_loss(offsets, logits, labels.to(device),
                                                       targets, quality)
