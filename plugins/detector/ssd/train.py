@@ -51,6 +51,7 @@ from plugins.detector.ssd.metrics import average_precision
 from plugins.detector.ssd.model import (
     DetectorConfig,
     SSDObjectness,
+    aligned_iou,
     anchors,
     box_iou,
     cxcywh_to_xyxy,
@@ -229,13 +230,7 @@ def box_quality(offsets: torch.Tensor, targets: torch.Tensor,
     (meaningful on foreground anchors only), without gradient."""
     with torch.no_grad():
         predicted = cxcywh_to_xyxy(decode(offsets.detach().float(), anchor_cxcywh))
-        truth = cxcywh_to_xyxy(decode(targets, anchor_cxcywh))
-        lt = torch.maximum(predicted[..., :2], truth[..., :2])
-        rb = torch.minimum(predicted[..., 2:], truth[..., 2:])
-        inter = (rb - lt).clamp(min=0).prod(-1)
-        area = ((predicted[..., 2:] - predicted[..., :2]).clamp(min=0).prod(-1)
-                + (truth[..., 2:] - truth[..., :2]).clamp(min=0).prod(-1))
-        return inter / (area - inter).clamp(min=1e-12)
+        return aligned_iou(predicted, cxcywh_to_xyxy(decode(targets, anchor_cxcywh)))
 
 
 def detection_loss(offsets: torch.Tensor, logits: torch.Tensor, labels: torch.Tensor,
