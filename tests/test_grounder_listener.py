@@ -18,7 +18,9 @@ from orchestrator.types import BBox, CameraFrame, Detection
 from plugins.grounder.listener import ListenerGrounder
 from plugins.grounder.listener.colours import colour_alias
 from plugins.grounder.listener.distill import Teachers, ranking_loss
+from plugins.grounder.listener.inference import first_reading
 from plugins.grounder.listener.model import Listener, ListenerConfig
+from plugins.grounder.listener.neighbours import WordNeighbours, one_edit_apart
 from plugins.grounder.listener.text import Vocabulary, tokenize, word_ngrams
 from plugins.grounder.listener.train import (
     AttributeHeads,
@@ -455,3 +457,37 @@ def test_a_student_learns_the_teachers_scores(generated_scenes: Path, tmp_path: 
     with pytest.raises(TrainingError, match="--distill-weight must be 0 or more"):
         train(GrounderTrainOptions(data=str(generated_scenes), teachers=[str(SHIPPED)],
                                    distill_weight=-1.0, progress=False))
+
+
+def test_an_unknown_word_reads_as_the_learnt_word_nearest_in_meaning() -> None:
+    learnt = Vocabulary.build(["put the phone in the box", "the book", "the red mug",
+                               "the big phne", "the gray thing"] * 2).words
+    neighbours = WordNeighbours(learnt)
+    assert neighbours("telephone") == "phone" and neighbours("novel") == "book"
+    assert neighbours("phnoe") is None  # one swap from "phone": a misspelling, for trigrams
+    assert neighbours("crimson") is None  # colour names are the colour table's
+    assert neighbours("phone") is None  # learnt: its own vector
+    assert neighbours("zqxjv") is None  # nothing learnt is close enough
+    assert "phne" not in neighbours._targets and "red" not in neighbours._targets
+    vocab = Vocabulary(learnt, aliases=first_reading([colour_alias, neighbours]))
+    assert torch.equal(vocab.encode(["the telephone"])[0], vocab.encode(["the phone"])[0])
+    assert torch.equal(vocab.encode(["the crimson mug"])[1], vocab.encode(["the red mug"])[1])
+    assert one_edit_apart("mug", "jug") and one_edit_apart("phone", "phnoe")
+    assert not one_edit_apart("phone", "pohen")
+
+
+def test_the_shipped_listener_reads_telephone_as_phone_unless_told_not_to(
+        shipped: ListenerGrounder, generated_scenes: Path) -> None:
+    frame, detections, _ = _frame_and_boxes(generated_scenes)
+
+    def scores(grounder: ListenerGrounder, text: str) -> list[float]:
+        return list(grounder.grounder_ground(sentences=[text], frame=frame,
+                                             detections=detections).object_scores)
+
+    assert scores(shipped, "grab the telephone") == scores(shipped, "grab the phone")
+    literal = ListenerGrounder({"word_neighbours": False})
+    assert scores(literal, "grab the phone") == scores(shipped, "grab the phone")
+    assert not np.allclose(scores(literal, "grab the telephone"),
+                           scores(shipped, "grab the telephone"))
+    with pytest.raises(ValueError, match=r"'neighbour_similarity' must be a number in \[0, 1\]"):
+        ListenerGrounder({"neighbour_similarity": 2})

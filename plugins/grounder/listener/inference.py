@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -19,10 +20,22 @@ from plugins.grounder.listener.model import (
     SceneBatch,
     collate,
 )
+from plugins.grounder.listener.neighbours import WordNeighbours
 from plugins.grounder.listener.sentence import SentenceEncoder, shared_encoder
 from plugins.grounder.listener.text import Vocabulary
 
 SURE_DESTINATION = 0.5  # below this the instruction's own box guess yields to the replies
+
+
+def first_reading(readers: list[Callable[[str], str | None]]) -> Callable[[str], str | None]:
+    """One alias reader from several, asked in turn: the first that knows the word wins."""
+    def read(word: str) -> str | None:
+        for reader in readers:
+            meant = reader(word)
+            if meant is not None:
+                return meant
+        return None
+    return read
 
 
 @dataclass
@@ -76,10 +89,13 @@ class LoadedListener:
     _seen: _Seen | None = field(default=None, repr=False)
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, colour_names: bool = True) -> LoadedListener:
+    def from_checkpoint(cls, path: str | Path, colour_names: bool = True,
+                        neighbour_similarity: float | None = None) -> LoadedListener:
         """`colour_names`: read a colour name it never learnt as its palette colour's
-        word (colours.py), as the plugin does by default; off, the words are read exactly
-        as in training."""
+        word (colours.py); `neighbour_similarity`: read another word it never learnt as
+        the learnt word nearest in meaning, when at least this close (neighbours.py).
+        The plugin does both by default; with neither, the words are read exactly as in
+        training."""
         data = read_checkpoint(path, "listener", CHECKPOINT_FORMAT)
         model = Listener(ListenerConfig(**data["config"]))
         model.load_state_dict(data["model"])
@@ -87,7 +103,10 @@ class LoadedListener:
         model.cnn.channels_last()
         meta = {k: data.get(k) for k in ("epoch", "epochs", "history", "options")}
         encoder = shared_encoder() if model.config.sentence_dim else None
-        vocab = Vocabulary(data["vocab"], aliases=colour_alias if colour_names else None)
+        readers = [colour_alias] if colour_names else []
+        if neighbour_similarity is not None:
+            readers.append(WordNeighbours(data["vocab"], neighbour_similarity))
+        vocab = Vocabulary(data["vocab"], aliases=first_reading(readers) if readers else None)
         return cls(model, vocab, meta, encoder)
 
     @torch.no_grad()
