@@ -1,21 +1,27 @@
-"""Rewrite scenario files' instructions in words the instruction generator never uses.
+"""Rewrite scenario files' instructions in words or a manner the generator never uses.
 
     python bench/restyle.py SCENARIO... --out out/restyled
+    python bench/restyle.py SCENARIO... --out out/spoken --style spoken
     saypick eval out/restyled --json out/eval-restyled.json
 
 People name things in ways no generator lists: "the crimson one", "the plushie", "the
-orb". This replaces every colour word and most object nouns of each instruction and
-answer, as whole words, by a synonym the generator's vocabulary lacks (the table below),
-and writes the files again under --out with the same scenes and ground truth. Comparing
-a grounder on the original and restyled files shows how much it depends on the
-generator's own words: a word-level model sees most of these as unknown.
+orb". The `synonyms` style (the default) replaces every colour word and most object
+nouns of each instruction and answer, as whole words, by a synonym the generator's
+vocabulary lacks (the table below). People also speak the way no one writes: the
+`spoken` style puts hesitations ("uh", "um", "you know,", "like") before about one word
+in six and says about one word in sixteen twice ("the the"), seeded, so the same files
+give the same rewording. Either way the files are written again under --out with the
+same scenes and ground truth; comparing a grounder on the original and rewritten files
+shows how much it depends on the generator's words and manner.
 """
 
 from __future__ import annotations
 
 import argparse
+import random
 import re
 import sys
+import zlib
 from pathlib import Path
 
 import yaml
@@ -42,8 +48,30 @@ _WORD = re.compile(r"\b(" + "|".join(sorted(SYNONYMS, key=len, reverse=True)) + 
                    re.IGNORECASE)
 
 
+FILLERS = ("uh", "um", "uh,", "um,", "er", "like", "you know,", "hmm")
+FILLER_SHARE = 0.18  # of the words after the first: a hesitation before it
+REPEAT_SHARE = 0.06  # of the words: said twice
+
+
 def restyle(text: str) -> str:
     return _WORD.sub(lambda m: SYNONYMS[m.group(1).lower()], text)
+
+
+def speak(text: str, seed: int = 0) -> str:
+    """The sentence as someone might say it, hesitations and repeats included; the same
+    text and seed give the same rewording."""
+    rng = random.Random(zlib.crc32(f"{seed}:{text}".encode()))
+    out: list[str] = []
+    for i, word in enumerate(text.split()):
+        if i > 0 and rng.random() < FILLER_SHARE:
+            out.append(rng.choice(FILLERS))
+        out.append(word)
+        if rng.random() < REPEAT_SHARE:
+            out.append(word)
+    return " ".join(out)
+
+
+STYLES = {"synonyms": restyle, "spoken": speak}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -51,7 +79,11 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("scenarios", nargs="+", help="scenario files or folders of them")
     parser.add_argument("--out", required=True, help="folder for the rewritten files")
+    parser.add_argument("--style", choices=sorted(STYLES), default="synonyms",
+                        help="synonyms: words the generator never uses (default); "
+                             "spoken: hesitations and repeated words")
     args = parser.parse_args(argv)
+    rewrite = STYLES[args.style]
     try:
         files = scenario_files(args.scenarios)
         load_scenarios(files)  # every file valid before any is rewritten
@@ -64,15 +96,15 @@ def main(argv: list[str] | None = None) -> int:
     for path in files:
         data = yaml.safe_load(path.read_text())
         for instruction in data.get("instructions", []):
-            new = restyle(instruction["text"])
+            new = rewrite(instruction["text"])
             changed += new != instruction["text"]
             total += 1
             instruction["text"] = new
             if instruction.get("answers"):
-                instruction["answers"] = [restyle(a) for a in instruction["answers"]]
+                instruction["answers"] = [rewrite(a) for a in instruction["answers"]]
         (out / path.name).write_text(yaml.safe_dump(data, sort_keys=False))
-    print(f"restyle: {len(files)} files, {changed} of {total} instructions reworded, "
-          f"written to {out}")
+    print(f"restyle ({args.style}): {len(files)} files, {changed} of {total} instructions "
+          f"reworded, written to {out}")
     return 0
 
 

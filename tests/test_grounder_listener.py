@@ -491,3 +491,18 @@ def test_the_shipped_listener_reads_telephone_as_phone_unless_told_not_to(
                            scores(shipped, "grab the telephone"))
     with pytest.raises(ValueError, match=r"'neighbour_similarity' must be a number in \[0, 1\]"):
         ListenerGrounder({"neighbour_similarity": 2})
+
+
+def test_unreadable_encoder_files_leave_unknown_words_unknown(
+        monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture,
+        tmp_path: Path) -> None:
+    from plugins.grounder.listener import sentence
+
+    monkeypatch.setattr(sentence, "model_dir", lambda: tmp_path)  # a folder with no model
+    sentence.shared_encoder.cache_clear()
+    try:
+        neighbours = WordNeighbours(["<pad>", "<unk>", "the", "phone"])
+        assert neighbours("telephone") is None
+        assert "cannot read the sentence encoder" in caplog.text
+    finally:
+        sentence.shared_encoder.cache_clear()  # the next test loads the real one again

@@ -30,6 +30,26 @@ def test_restyled_files_keep_the_scene_and_reword_colours_and_nouns(tmp_path: Pa
         "Can you put the crimson tumbler in the slate bin?"  # destinations keep their words
 
 
+def test_spoken_files_say_the_same_words_in_order_with_hesitations(tmp_path: Path) -> None:
+    subprocess.run([sys.executable, str(ROOT / "bench" / "restyle.py"), str(DEMO), "--out",
+                    str(tmp_path), "--style", "spoken"], capture_output=True, text=True,
+                   check=True)
+    before, after = load_scenario(DEMO), load_scenario(tmp_path / DEMO.name)
+    assert after.objects == before.objects
+    sys.path.insert(0, str(ROOT / "bench"))
+    from restyle import FILLERS, speak
+
+    text = "pick up the yellow book in the bottom left box and put it in the top right box"
+    said = speak(text)
+    assert said == speak(text) != text  # seeded: the same rewording every time
+    pieces = {piece for filler in FILLERS for piece in filler.split()}  # "you know,"
+    words = [w for w in said.split() if w not in pieces]
+    kept = [w for i, w in enumerate(words) if i == 0 or w != words[i - 1]]
+    assert kept == text.split()  # nothing dropped or reordered, only added
+    for spoken, written in zip(after.instructions, before.instructions, strict=True):
+        assert (spoken.target, spoken.destination) == (written.target, written.destination)
+
+
 def test_a_broken_file_is_named_and_nothing_is_written(tmp_path: Path) -> None:
     bad = tmp_path / "bad.yaml"
     bad.write_text("format: 1\nname: bad\nobjects: []\ninstructions: []\ncolour: red\n")

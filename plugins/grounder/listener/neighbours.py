@@ -23,12 +23,15 @@ when the first one arrives, not with the plugin.
 
 from __future__ import annotations
 
+import logging
 from typing import TYPE_CHECKING
 
 from plugins.grounder.listener.colours import COLOUR_NAMES
 
 if TYPE_CHECKING:  # torch is imported when the plugin is built, not when it is listed
     import torch
+
+log = logging.getLogger("saypick")
 
 DEFAULT_SIMILARITY = 0.55  # docs/grounder.md: where right readings give way to wrong ones
 MIN_LETTERS = 3  # "a", "ok": too short to mean anything alone
@@ -63,9 +66,15 @@ class WordNeighbours:
     def _load(self) -> None:
         import torch
 
-        from plugins.grounder.listener.sentence import shared_encoder
+        from plugins.grounder.listener.sentence import SentenceEncoderError, shared_encoder
 
-        encoder = shared_encoder()
+        try:
+            encoder = shared_encoder()
+        except SentenceEncoderError as exc:
+            # unreadable encoder files: the words stay unknown and the robot goes on
+            log.warning("listener: unknown words are read as they are: %s", exc)
+            self._targets, self._vectors = [], torch.zeros(0, 1)
+            return
         colours = set(COLOUR_NAMES) | set(COLOUR_NAMES.values())
         self._targets = [
             w for w in self._words if w not in colours
