@@ -38,6 +38,7 @@ from plugins.detector.ssd.model import (
     box_iou,
     cxcywh_to_xyxy,
     decode,
+    demoting_nms,
     nms,
 )
 from plugins.detector.ssd.train import (
@@ -394,6 +395,25 @@ def test_nms_keeps_the_best_of_overlapping_boxes() -> None:
     assert nms(boxes, scores, 0.2).tolist() == [2, 1]
 
 
+def test_nms_demotes_a_neighbour_in_a_pile_and_drops_a_second_box_on_one_object() -> None:
+    boxes = torch.tensor([[0.0, 0.0, 10.0, 10.0],    # the best box
+                          [0.0, 2.9, 10.0, 12.9],    # an object beside it: IoU 0.55
+                          [0.5, 0.5, 10.5, 10.5],    # the same object again: IoU 0.82
+                          [30.0, 0.0, 40.0, 10.0]])  # far away
+    scores = torch.tensor([0.9, 0.8, 0.85, 0.3])
+    overlap = float(box_iou(boxes[:1], boxes[1:2])[0, 0])
+    assert 0.5 < overlap < 0.6
+    assert nms(boxes, scores, 0.5).tolist() == [0, 3]  # plain NMS loses the neighbour
+    kept, demoted = demoting_nms(boxes, scores, 0.5, 0.6, 0.0)
+    assert kept.tolist() == [0, 1, 3]  # ... this keeps it, scored below the far box
+    assert demoted.tolist() == pytest.approx([0.9, 0.8 * (1 - overlap), 0.3], abs=1e-6)
+    assert demoting_nms(boxes, scores, 0.5, 0.6, 0.4)[0].tolist() == [0]  # under the floor
+    same, _ = demoting_nms(boxes, scores, 0.5, 0.5, 0.0)
+    assert same.tolist() == nms(boxes, scores, 0.5).tolist()
+    with pytest.raises(ValueError, match="'nms_drop_iou' \\(0.4\\) must be at least 'nms_iou'"):
+        SSDObjectnessDetector({"nms_drop_iou": 0.4})
+
+
 def test_ap50_matches_the_hand_computed_example() -> None:
     truths = [[[0, 0, 10, 10], [20, 0, 10, 10]], [[0, 0, 10, 10]]]
     detections = [
@@ -421,7 +441,8 @@ def test_a_missing_checkpoint_says_how_to_train_one(tmp_path: Path) -> None:
 
 def test_unknown_or_bad_options_are_refused(trained: Path) -> None:
     with pytest.raises(ValueError, match="unknown option 'threshold'.*allowed: checkpoint, "
-                                         "flip, max_detections, nms_iou, score_threshold"):
+                                         "flip, max_detections, nms_drop_iou, nms_iou, "
+                                         "score_threshold"):
         SSDObjectnessDetector({"threshold": 0.5})
     with pytest.raises(ValueError, match="'nms_iou' must be a number in"):
         SSDObjectnessDetector({"checkpoint": str(trained), "nms_iou": 1.5})

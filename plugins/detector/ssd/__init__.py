@@ -7,7 +7,11 @@ default) also reads the frame's depth map, as a height above the scene's floor. 
 * `checkpoint` — the trained weights (default `models/detector.pt`); a relative path is
   looked up from the working directory, then from the project root;
 * `score_threshold` — least objectness kept (default 0.15);
-* `nms_iou` — overlap above which the weaker of two boxes is dropped (default 0.5);
+* `nms_iou` — overlap above which the weaker of two boxes is demoted, its objectness
+  multiplied by (1 - IoU) (default 0.5);
+* `nms_drop_iou` — overlap above which it is dropped instead (default 0.6; equal to
+  `nms_iou`, plain NMS): objects in a pile overlap by 0.5-0.6, second boxes on one
+  object by more (docs/detector.md);
 * `max_detections` — at most this many boxes, best first (default 100);
 * `flip` — also read the mirror image and average every anchor's two boxes and scores
   (default false; true doubles the detector's time).
@@ -38,6 +42,9 @@ OPTION_DEFAULTS: dict[str, Any] = {
     # boxes is hardly misled by the weak ones they add; at 0.05 it is.
     "score_threshold": 0.15,
     "nms_iou": 0.5,
+    # Between the two overlaps a box is demoted, not dropped: a pile's objects keep their
+    # boxes, lower in the ranking (public AP50 98.5% against 98.1%; docs/detector.md).
+    "nms_drop_iou": 0.6,
     "max_detections": 100,
     # Also read the mirror image and average every anchor's two readings: better-placed
     # boxes (AP50 +0.5 on val) for twice the detector's time, and on the generated splits
@@ -57,6 +64,13 @@ class SSDObjectnessDetector:
         self.score_threshold = number_option(owner, options, OPTION_DEFAULTS,
                                              "score_threshold", 0.0, 1.0)
         self.nms_iou = number_option(owner, options, OPTION_DEFAULTS, "nms_iou", 0.0, 1.0)
+        self.nms_drop_iou = number_option(owner, options, OPTION_DEFAULTS, "nms_drop_iou",
+                                          0.0, 1.0)
+        if self.nms_drop_iou < self.nms_iou:
+            raise ValueError(f"ssd-objectness detector: 'nms_drop_iou' ({self.nms_drop_iou:g})"
+                             f" must be at least 'nms_iou' ({self.nms_iou:g}): boxes "
+                             f"overlapping by more than 'nms_iou' are demoted, by more than "
+                             f"'nms_drop_iou' dropped")
         limit = options.get("max_detections", OPTION_DEFAULTS["max_detections"])
         if isinstance(limit, bool) or not isinstance(limit, int) or limit < 1:
             raise ValueError(f"ssd-objectness detector: 'max_detections' must be an integer "
@@ -81,13 +95,14 @@ class SSDObjectnessDetector:
 
     @hookimpl
     def detector_rank(self, frame: CameraFrame) -> list[Detection]:
-        # the same boxes as detector_detect above its cut: greedy NMS only ever drops a
-        # box for a better-scored one
+        # the same boxes and scores as detector_detect above its cut: NMS only ever drops
+        # or demotes a box for a better-scored one
         return self._boxes(frame, RANK_FLOOR, RANK_LIMIT)
 
     def _boxes(self, frame: CameraFrame, threshold: float, limit: int) -> list[Detection]:
         found = self.detector.detect(frame.rgb, threshold, self.nms_iou, limit,
-                                     depth=frame.depth, flip=self.flip)
+                                     depth=frame.depth, flip=self.flip,
+                                     drop_iou=self.nms_drop_iou)
         return [Detection(box=BBox(*box), score=score) for box, score in found]
 
 

@@ -22,6 +22,7 @@ from plugins.detector.ssd.model import (
     anchors,
     cxcywh_to_xyxy,
     decode,
+    demoting_nms,
     mirrored_anchors,
     nms,
 )
@@ -93,6 +94,7 @@ def predict(
     nms_iou: float,
     max_detections: int,
     mirror: torch.Tensor | None = None,
+    drop_iou: float | None = None,
 ) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """Network input (N, C, S, S) -> per image (xyxy normalised boxes, scores), best first,
     after thresholding, NMS and the cap. `network`: the model, given network_input(), or
@@ -129,8 +131,12 @@ def predict(
         # boxes clamped to nothing (off the image) are not objects
         real = ((b[:, 2] - b[:, 0]) > 1e-4) & ((b[:, 3] - b[:, 1]) > 1e-4)
         b, s = b[real], s[real]
-        kept = nms(b, s, nms_iou)[:max_detections]
-        out.append((b[kept], s[kept]))
+        if drop_iou is None or drop_iou <= nms_iou:
+            kept = nms(b, s, nms_iou)[:max_detections]
+            out.append((b[kept], s[kept]))
+        else:  # overlaps between the two limits demote rather than drop
+            kept, demoted = demoting_nms(b, s, nms_iou, drop_iou, score_threshold)
+            out.append((b[kept[:max_detections]], demoted[:max_detections]))
     return out
 
 
@@ -169,10 +175,12 @@ class LoadedDetector:
                nms_iou: float = DEFAULTS["nms_iou"],
                max_detections: int = DEFAULTS["max_detections"],
                depth: np.ndarray | None = None,
-               flip: bool = DEFAULTS["flip"]) -> list[tuple[list[float], float]]:
+               flip: bool = DEFAULTS["flip"],
+               drop_iou: float | None = None) -> list[tuple[list[float], float]]:
         """Boxes [x, y, w, h] in the pixels of `rgb`, with their objectness, best first.
         `depth` ((H, W) metres) is required by an RGB-D checkpoint, ignored otherwise;
-        `flip` also reads the mirror image and averages the two (see predict)."""
+        `flip` also reads the mirror image and averages the two (see predict);
+        `drop_iou` above `nms_iou`: overlaps between the two demote (demoting_nms)."""
         height, width = rgb.shape[:2]
         side = self.config.image_size
         heights = None
@@ -185,7 +193,7 @@ class LoadedDetector:
         mirror = self.mirror if flip else None
         boxes, scores = predict(self.model.read_standardized, self.anchor_boxes,
                                 image.to(self.device), score_threshold, nms_iou,
-                                max_detections, mirror)[0]
+                                max_detections, mirror, drop_iou)[0]
         scale = torch.tensor([width, height, width, height], dtype=torch.float32)
         pixels = (boxes * scale).tolist()
         return [([x0, y0, x1 - x0, y1 - y0], float(score))

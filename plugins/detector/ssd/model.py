@@ -233,3 +233,38 @@ def nms(boxes: torch.Tensor, scores: torch.Tensor, iou_threshold: float) -> torc
         keep.append(i)
         suppressed |= overlaps[i]
     return order[torch.tensor(keep, dtype=torch.long)]
+
+
+def demoting_nms(boxes: torch.Tensor, scores: torch.Tensor, demote_iou: float,
+                 drop_iou: float, floor: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """NMS that demotes before it drops (linear soft-NMS, Bodla et al. 2017, with a hard
+    limit): taking the boxes best first, each one kept multiplies the score of every box
+    overlapping it by more than `demote_iou` by (1 - IoU), and drops those overlapping it
+    by more than `drop_iou`. Two objects in a pile overlap by 0.5-0.6 often enough that
+    dropping the weaker loses an object; a box on the same object again overlaps by
+    more. Boxes whose score falls under `floor` are not kept. Returns the indices kept
+    and their scores, best first; with drop_iou == demote_iou it keeps what nms() keeps.
+
+    Only boxes kept earlier, hence scored higher than any box they demote, change a
+    score, so boxes under a cut never change the ones above it: a lower `floor` only
+    adds boxes below the higher one's."""
+    if boxes.numel() == 0:
+        return torch.zeros(0, dtype=torch.long), torch.zeros(0)
+    order = torch.argsort(scores, descending=True, stable=True)
+    current = scores[order].clone()
+    overlaps = box_iou(boxes[order], boxes[order])
+    open_ = torch.ones(len(order), dtype=torch.bool)
+    keep: list[int] = []
+    kept_scores: list[float] = []
+    while True:
+        waiting = current.masked_fill(~open_, -1.0)
+        i = int(waiting.argmax())  # the first of equal scores: ties break by order
+        if not open_[i] or float(waiting[i]) < floor:
+            break
+        keep.append(i)
+        kept_scores.append(float(current[i]))
+        open_[i] = False
+        overlap = overlaps[i]
+        open_ &= overlap <= drop_iou
+        current = torch.where(overlap > demote_iou, current * (1.0 - overlap), current)
+    return order[torch.tensor(keep, dtype=torch.long)], torch.tensor(kept_scores)
