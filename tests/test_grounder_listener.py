@@ -269,21 +269,23 @@ def test_a_colour_name_never_learnt_reads_as_the_palette_colour_it_means() -> No
     assert colour_alias("navy") == "blue" and colour_alias("table") is None
 
 
-def test_the_shipped_listener_reads_crimson_as_red_unless_told_not_to(
-        shipped: ListenerGrounder, generated_scenes: Path) -> None:
+@pytest.mark.parametrize(("option", "unknown", "learnt"), [
+    ("colour_names", "the crimson thing", "the red thing"),
+    ("word_neighbours", "grab the telephone", "grab the phone"),
+])
+def test_the_shipped_listener_reads_a_word_it_never_learnt_as_one_it_did_unless_told_not_to(
+        shipped: ListenerGrounder, generated_scenes: Path, option: str, unknown: str,
+        learnt: str) -> None:
     frame, detections, _ = _frame_and_boxes(generated_scenes)
 
     def scores(grounder: ListenerGrounder, text: str) -> list[float]:
         return list(grounder.grounder_ground(sentences=[text], frame=frame,
                                              detections=detections).object_scores)
 
-    assert scores(shipped, "the crimson thing") == scores(shipped, "the red thing")
-    literal = ListenerGrounder({"colour_names": False})
-    assert scores(literal, "the red thing") == scores(shipped, "the red thing")
-    assert not np.allclose(scores(literal, "the crimson thing"),
-                           scores(shipped, "the crimson thing"))
-    with pytest.raises(ValueError, match="'colour_names' must be true or false"):
-        ListenerGrounder({"colour_names": "yes"})
+    assert scores(shipped, unknown) == scores(shipped, learnt)
+    literal = ListenerGrounder({option: False})
+    assert scores(literal, learnt) == scores(shipped, learnt)
+    assert not np.allclose(scores(literal, unknown), scores(shipped, unknown))
 
 
 def test_a_missing_checkpoint_or_a_bad_option_is_a_clear_error(tmp_path: Path) -> None:
@@ -291,6 +293,10 @@ def test_a_missing_checkpoint_or_a_bad_option_is_a_clear_error(tmp_path: Path) -
         ListenerGrounder({"checkpoint": str(tmp_path / "none.pt")})
     with pytest.raises(ValueError, match="unknown option 'chekpoint'"):
         ListenerGrounder({"chekpoint": "x"})
+    with pytest.raises(ValueError, match="'colour_names' must be true or false"):
+        ListenerGrounder({"colour_names": "yes"})
+    with pytest.raises(ValueError, match=r"'neighbour_similarity' must be a number in \[0, 1\]"):
+        ListenerGrounder({"neighbour_similarity": 2})
     junk = tmp_path / "junk.pt"
     torch.save({"kind": "something else"}, junk)
     with pytest.raises(ValueError, match="not a checkpoint of the listener model"):
@@ -474,23 +480,6 @@ def test_an_unknown_word_reads_as_the_learnt_word_nearest_in_meaning() -> None:
     assert torch.equal(vocab.encode(["the crimson mug"])[1], vocab.encode(["the red mug"])[1])
     assert one_edit_apart("mug", "jug") and one_edit_apart("phone", "phnoe")
     assert not one_edit_apart("phone", "pohen")
-
-
-def test_the_shipped_listener_reads_telephone_as_phone_unless_told_not_to(
-        shipped: ListenerGrounder, generated_scenes: Path) -> None:
-    frame, detections, _ = _frame_and_boxes(generated_scenes)
-
-    def scores(grounder: ListenerGrounder, text: str) -> list[float]:
-        return list(grounder.grounder_ground(sentences=[text], frame=frame,
-                                             detections=detections).object_scores)
-
-    assert scores(shipped, "grab the telephone") == scores(shipped, "grab the phone")
-    literal = ListenerGrounder({"word_neighbours": False})
-    assert scores(literal, "grab the phone") == scores(shipped, "grab the phone")
-    assert not np.allclose(scores(literal, "grab the telephone"),
-                           scores(shipped, "grab the telephone"))
-    with pytest.raises(ValueError, match=r"'neighbour_similarity' must be a number in \[0, 1\]"):
-        ListenerGrounder({"neighbour_similarity": 2})
 
 
 def test_unreadable_encoder_files_leave_unknown_words_unknown(
