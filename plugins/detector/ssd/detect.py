@@ -24,7 +24,6 @@ from plugins.detector.ssd.model import (
     decode,
     demoting_nms,
     mirrored_anchors,
-    nms,
 )
 
 CHECKPOINT_FORMAT = 1
@@ -131,12 +130,10 @@ def predict(
         # boxes clamped to nothing (off the image) are not objects
         real = ((b[:, 2] - b[:, 0]) > 1e-4) & ((b[:, 3] - b[:, 1]) > 1e-4)
         b, s = b[real], s[real]
-        if drop_iou is None or drop_iou <= nms_iou:
-            kept = nms(b, s, nms_iou)[:max_detections]
-            out.append((b[kept], s[kept]))
-        else:  # overlaps between the two limits demote rather than drop
-            kept, demoted = demoting_nms(b, s, nms_iou, drop_iou, score_threshold)
-            out.append((b[kept[:max_detections]], demoted[:max_detections]))
+        # overlaps between nms_iou and drop_iou demote rather than drop; None: plain NMS
+        drop = nms_iou if drop_iou is None else max(drop_iou, nms_iou)
+        kept, kept_scores = demoting_nms(b, s, nms_iou, drop, score_threshold)
+        out.append((b[kept[:max_detections]], kept_scores[:max_detections]))
     return out
 
 

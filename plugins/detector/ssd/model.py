@@ -221,18 +221,7 @@ def decode(offsets: torch.Tensor, anchor_cxcywh: torch.Tensor) -> torch.Tensor:
 
 def nms(boxes: torch.Tensor, scores: torch.Tensor, iou_threshold: float) -> torch.Tensor:
     """Greedy non-maximum suppression of (N, 4) xyxy boxes: indices kept, best first."""
-    if boxes.numel() == 0:
-        return torch.zeros(0, dtype=torch.long)
-    order = torch.argsort(scores, descending=True, stable=True)  # ties keep their order
-    overlaps = box_iou(boxes[order], boxes[order]) > iou_threshold
-    suppressed = torch.zeros(len(order), dtype=torch.bool)
-    keep = []
-    for i in range(len(order)):
-        if suppressed[i]:
-            continue
-        keep.append(i)
-        suppressed |= overlaps[i]
-    return order[torch.tensor(keep, dtype=torch.long)]
+    return demoting_nms(boxes, scores, iou_threshold, iou_threshold, -math.inf)[0]
 
 
 def demoting_nms(boxes: torch.Tensor, scores: torch.Tensor, demote_iou: float,
@@ -243,14 +232,14 @@ def demoting_nms(boxes: torch.Tensor, scores: torch.Tensor, demote_iou: float,
     by more than `drop_iou`. Two objects in a pile overlap by 0.5-0.6 often enough that
     dropping the weaker loses an object; a box on the same object again overlaps by
     more. Boxes whose score falls under `floor` are not kept. Returns the indices kept
-    and their scores, best first; with drop_iou == demote_iou it keeps what nms() keeps.
+    and their scores, best first; with drop_iou == demote_iou it is plain greedy NMS.
 
     Only boxes kept earlier, hence scored higher than any box they demote, change a
     score, so boxes under a cut never change the ones above it: a lower `floor` only
     adds boxes below the higher one's."""
     if boxes.numel() == 0:
         return torch.zeros(0, dtype=torch.long), torch.zeros(0)
-    order = torch.argsort(scores, descending=True, stable=True)
+    order = torch.argsort(scores, descending=True, stable=True)  # ties keep their order
     current = scores[order].clone()
     overlaps = box_iou(boxes[order], boxes[order])
     open_ = torch.ones(len(order), dtype=torch.bool)

@@ -31,6 +31,8 @@ from plugins.grounder.listener.colours import COLOUR_NAMES
 if TYPE_CHECKING:  # torch is imported when the plugin is built, not when it is listed
     import torch
 
+    from plugins.grounder.listener.sentence import SentenceEncoder
+
 log = logging.getLogger("saypick")
 
 DEFAULT_SIMILARITY = 0.55  # docs/grounder.md: where right readings give way to wrong ones
@@ -60,26 +62,26 @@ class WordNeighbours:
         self.similarity = similarity
         self._spelled = [w for w in learnt if w.isalpha()]
         self._words = [w for w in self._spelled if len(w) >= MIN_LETTERS]
-        self._targets: list[str] | None = None
+        self._targets: list[str] | None = None  # with their vectors, once loaded
         self._vectors: torch.Tensor | None = None
+        self._encoder: SentenceEncoder | None = None
 
     def _load(self) -> None:
-        import torch
-
         from plugins.grounder.listener.sentence import SentenceEncoderError, shared_encoder
 
+        self._targets = []
         try:
             encoder = shared_encoder()
         except SentenceEncoderError as exc:
             # unreadable encoder files: the words stay unknown and the robot goes on
             log.warning("listener: unknown words are read as they are: %s", exc)
-            self._targets, self._vectors = [], torch.zeros(0, 1)
             return
         colours = set(COLOUR_NAMES) | set(COLOUR_NAMES.values())
         self._targets = [
             w for w in self._words if w not in colours
             and len(encoder.tokenizer.encode(w, add_special_tokens=False).ids) == 1]
-        self._vectors = encoder.encode(self._targets) if self._targets else torch.zeros(0, 1)
+        if self._targets:
+            self._encoder, self._vectors = encoder, encoder.encode(self._targets)
 
     def __call__(self, word: str) -> str | None:
         if (word in self.learnt or not word.isalpha() or len(word) < MIN_LETTERS
@@ -89,11 +91,8 @@ class WordNeighbours:
             return None
         if self._targets is None:
             self._load()
-        if not self._targets:
+        if self._encoder is None or self._vectors is None:  # nothing to read it as
             return None
-        from plugins.grounder.listener.sentence import shared_encoder
-
-        assert self._vectors is not None
-        closeness = self._vectors @ shared_encoder().encode([word])[0]
+        closeness = self._vectors @ self._encoder.encode([word])[0]
         best = int(closeness.argmax())
         return self._targets[best] if float(closeness[best]) >= self.similarity else None
