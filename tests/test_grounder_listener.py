@@ -21,7 +21,12 @@ from plugins.grounder.listener.distill import Teachers, ranking_loss
 from plugins.grounder.listener.inference import first_reading
 from plugins.grounder.listener.model import Listener, ListenerConfig
 from plugins.grounder.listener.neighbours import WordNeighbours, one_edit_apart
-from plugins.grounder.listener.text import Vocabulary, tokenize, word_ngrams
+from plugins.grounder.listener.text import (
+    Vocabulary,
+    tokenize,
+    without_hesitations,
+    word_ngrams,
+)
 from plugins.grounder.listener.train import (
     AttributeHeads,
     GrounderTrainOptions,
@@ -272,8 +277,9 @@ def test_a_colour_name_never_learnt_reads_as_the_palette_colour_it_means() -> No
 @pytest.mark.parametrize(("option", "unknown", "learnt"), [
     ("colour_names", "the crimson thing", "the red thing"),
     ("word_neighbours", "grab the telephone", "grab the phone"),
+    ("drop_hesitations", "grab, uh, the the phone", "grab, the phone"),
 ])
-def test_the_shipped_listener_reads_a_word_it_never_learnt_as_one_it_did_unless_told_not_to(
+def test_the_shipped_listener_reads_unlearnt_words_and_hesitations_as_typed_unless_told_not_to(
         shipped: ListenerGrounder, generated_scenes: Path, option: str, unknown: str,
         learnt: str) -> None:
     frame, detections, _ = _frame_and_boxes(generated_scenes)
@@ -286,6 +292,15 @@ def test_the_shipped_listener_reads_a_word_it_never_learnt_as_one_it_did_unless_
     literal = ListenerGrounder({option: False})
     assert scores(literal, learnt) == scores(shipped, learnt)
     assert not np.allclose(scores(literal, unknown), scores(shipped, unknown))
+
+
+def test_a_spoken_sentence_reads_as_typed_without_hesitations_or_faltering_repeats() -> None:
+    assert (without_hesitations("Um, put the uh the the red can in, er, the left box.")
+            == "put the red can in, the left box.")
+    assert without_hesitations("the, you know, red can") == "the, red can"
+    # a doubled content word may be meant, and stays
+    assert without_hesitations("on the right right away") == "on the right right away"
+    assert without_hesitations("uh, hmm") == "uh, hmm"  # nothing else said: left as said
 
 
 def test_a_missing_checkpoint_or_a_bad_option_is_a_clear_error(tmp_path: Path) -> None:

@@ -24,6 +24,10 @@ above 0.5), the product over all sentences. Options:
   installs.
 * `neighbour_similarity` — how close (cosine of the encoder's vectors, 0 to 1) the
   nearest learnt word must be to stand in for an unknown one; default 0.55.
+* `drop_hesitations` — leave hesitation sounds ("uh", "um", "er", "hmm") and "you know"
+  out of every sentence, and keep a small word said twice in a row ("the the") once, as
+  spoken instructions carry them and the typed ones the listener learnt from do not
+  (`text.without_hesitations`); default true.
 
 Train with `saypick train grounder` (docs/grounder.md). torch is imported only when the
 plugin is constructed, so listing plugins stays fast.
@@ -39,7 +43,7 @@ from orchestrator.types import BOX_CODES, CameraFrame, Detection, Grounding
 from plugins.grounder.listener.neighbours import DEFAULT_SIMILARITY
 
 OPTION_DEFAULTS: dict[str, Any] = {"checkpoint": "models/grounder.pt", "colour_names": True,
-                                   "word_neighbours": True,
+                                   "word_neighbours": True, "drop_hesitations": True,
                                    "neighbour_similarity": DEFAULT_SIMILARITY}
 TRAIN_HINT = ("saypick train grounder --data data --out models/grounder.pt "
               "(after `saypick data generate --split train` and `--split val`)")
@@ -54,6 +58,7 @@ class ListenerGrounder:
         owner = "listener grounder"
         reject_unknown(owner, options, OPTION_DEFAULTS)
         colour_names = flag_option(owner, options, OPTION_DEFAULTS, "colour_names")
+        drop_hesitations = flag_option(owner, options, OPTION_DEFAULTS, "drop_hesitations")
         similarity: float | None = number_option(owner, options, OPTION_DEFAULTS,
                                                  "neighbour_similarity", 0.0, 1.0)
         if not flag_option(owner, options, OPTION_DEFAULTS, "word_neighbours"):
@@ -71,6 +76,9 @@ class ListenerGrounder:
                                  f"`{TRAIN_HINT}`, or set the 'checkpoint' option")
         from plugins.grounder.listener.inference import ListenerEnsemble, LoadedListener
         from plugins.grounder.listener.sentence import SentenceEncoderError, model_dir
+        from plugins.grounder.listener.text import without_hesitations
+
+        self.typed = without_hesitations if drop_hesitations else None
 
         if similarity is not None:
             try:  # refused now, not at the first unknown word mid-run
@@ -92,6 +100,8 @@ class ListenerGrounder:
                         detections: list[Detection]) -> Grounding:
         if isinstance(sentences, str):
             sentences = [sentences]
+        if self.typed is not None:
+            sentences = [self.typed(s) for s in sentences]
         objects, boxes = self.listener.ground(list(sentences), frame.rgb, frame.depth,
                                               [d.box.as_list() for d in detections])
         return Grounding(object_scores=tuple(objects),

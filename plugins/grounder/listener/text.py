@@ -29,6 +29,36 @@ def tokenize(sentence: str) -> list[str]:
     return _WORD.findall(sentence.lower())[:MAX_TOKENS] or ["<empty>"]
 
 
+# Sounds people make while they think of the next word; never an object, box or place.
+HESITATIONS = frozenset({"uh", "uhh", "uhm", "um", "umm", "er", "erm", "hm", "hmm", "mm"})
+# Words people say twice while they think ("put the the can"). A doubled content word can
+# be meant ("on the right right away", "knocked over over to"), so only these collapse.
+FALTERING_WORDS = frozenset({"a", "an", "the", "this", "that", "it", "i", "to", "in",
+                             "into", "of", "and", "from", "at", "with", "is"})
+
+
+def without_hesitations(sentence: str) -> str:
+    """The sentence as it would have been typed: hesitation sounds and "you know" left
+    out, and a small word said twice in a row kept once ("put the uh the the red can" ->
+    "put the red can"). Spoken instructions carry these, and the listener learnt from
+    typed ones, where an unknown "uh" or a doubled "the" reads as more words to match. A
+    sentence of nothing else is returned as it is."""
+    pieces = sentence.split()
+    bare = [piece.strip(".,;:!?").lower() for piece in pieces]
+    kept: list[str] = []
+    last = ""
+    i = 0
+    while i < len(pieces):
+        if bare[i] == "you" and i + 1 < len(pieces) and bare[i + 1] == "know":
+            i += 2
+            continue
+        if not (bare[i] in HESITATIONS or (bare[i] == last and bare[i] in FALTERING_WORDS)):
+            kept.append(pieces[i])
+            last = bare[i]
+        i += 1
+    return " ".join(kept) if kept else sentence
+
+
 def word_ngrams(word: str) -> list[int]:
     """Hashed character trigrams of `<word>`, as bucket ids >= 1 (0 pads)."""
     marked = f"<{word}>"
