@@ -2,6 +2,7 @@
 
     python bench/restyle.py SCENARIO... --out out/restyled
     python bench/restyle.py SCENARIO... --out out/spoken --style spoken
+    python bench/restyle.py SCENARIO... --out out/digits --style digits
     saypick eval out/restyled --json out/eval-restyled.json
 
 People name things in ways no generator lists: "the crimson one", "the plushie", "the
@@ -10,9 +11,10 @@ nouns of each instruction and answer, as whole words, by a synonym the generator
 vocabulary lacks (the table below). People also speak the way no one writes: the
 `spoken` style puts hesitations ("uh", "um", "you know,", "like") before about one word
 in six and says about one word in sixteen twice ("the the"), seeded, so the same files
-give the same rewording. Either way the files are written again under --out with the
-same scenes and ground truth; comparing a grounder on the original and rewritten files
-shows how much it depends on the generator's words and manner.
+give the same rewording. The `digits` style writes ordinals in digits ("the 2nd can
+from the left"), which the generator spells out. Either way the files are written again
+under --out with the same scenes and ground truth; comparing a grounder on the original
+and rewritten files shows how much it depends on the generator's words and manner.
 """
 
 from __future__ import annotations
@@ -57,6 +59,15 @@ def restyle(text: str) -> str:
     return _WORD.sub(lambda m: SYNONYMS[m.group(1).lower()], text)
 
 
+DIGITS = {"first": "1st", "second": "2nd", "third": "3rd", "fourth": "4th", "fifth": "5th"}
+_ORDINAL = re.compile(r"\b(" + "|".join(DIGITS) + r")\b", re.IGNORECASE)
+
+
+def in_digits(text: str) -> str:
+    """Ordinals written as people often type them: "the second can" -> "the 2nd can"."""
+    return _ORDINAL.sub(lambda m: DIGITS[m.group(1).lower()], text)
+
+
 def speak(text: str, seed: int = 0) -> str:
     """The sentence as someone might say it, hesitations and repeats included; the same
     text and seed give the same rewording."""
@@ -71,7 +82,7 @@ def speak(text: str, seed: int = 0) -> str:
     return " ".join(out)
 
 
-STYLES = {"synonyms": restyle, "spoken": speak}
+STYLES = {"synonyms": restyle, "spoken": speak, "digits": in_digits}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -81,7 +92,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True, help="folder for the rewritten files")
     parser.add_argument("--style", choices=sorted(STYLES), default="synonyms",
                         help="synonyms: words the generator never uses (default); "
-                             "spoken: hesitations and repeated words")
+                             "spoken: hesitations and repeated words; digits: ordinals "
+                             "in digits (2nd)")
     args = parser.parse_args(argv)
     rewrite = STYLES[args.style]
     try:

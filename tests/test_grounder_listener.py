@@ -48,8 +48,9 @@ SHIPPED = ROOT / "models" / "grounder.pt"
 SHIPPED_DETECTOR = ROOT / "models" / "detector.pt"
 
 
-def test_a_misspelt_word_shares_most_of_its_spelling_with_the_word() -> None:
+def test_words_read_lowercase_with_ordinals_spelt_out_and_misspellings_by_their_letters() -> None:
     assert tokenize("Put the RED can, please!") == ["put", "the", "red", "can", "please"]
+    assert tokenize("the 2nd can, the 3rd box") == tokenize("the second can, the third box")
     right, typo = set(word_ngrams("yellow")), set(word_ngrams("yelow"))
     assert len(right & typo) >= len(typo) / 2
     vocab = Vocabulary.build(["the red can", "the red box"], min_count=2)

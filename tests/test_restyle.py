@@ -24,10 +24,12 @@ def test_restyled_files_keep_the_scene_and_reword_colours_and_nouns(tmp_path: Pa
     assert any(a.text != b.text for a, b in zip(after.instructions, before.instructions,
                                                  strict=True))
     sys.path.insert(0, str(ROOT / "bench"))
-    from restyle import restyle
+    from restyle import in_digits, restyle
 
     assert restyle("Can you put the red mug in the gray bin?") == \
         "Can you put the crimson tumbler in the slate bin?"  # destinations keep their words
+    assert in_digits("the Second can from the left, not the first") == \
+        "the 2nd can from the left, not the 1st"
 
 
 def test_spoken_files_say_the_same_words_in_order_with_hesitations(tmp_path: Path) -> None:

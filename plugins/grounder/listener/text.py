@@ -22,11 +22,18 @@ MAX_NGRAMS = 12  # trigrams kept per word: enough for words of up to ten letters
 MAX_TOKENS = 40  # words kept per sentence; instructions are far shorter
 
 _WORD = re.compile(r"[a-z]+|[0-9]+")
+_ORDINAL = re.compile(r"\b([0-9]{1,2})(?:st|nd|rd|th)\b")
+ORDINALS = ("zeroth", "first", "second", "third", "fourth", "fifth", "sixth", "seventh",
+            "eighth", "ninth", "tenth")
 
 
 def tokenize(sentence: str) -> list[str]:
-    """Lowercase words and numbers; punctuation and apostrophes split words."""
-    return _WORD.findall(sentence.lower())[:MAX_TOKENS] or ["<empty>"]
+    """Lowercase words and numbers; punctuation and apostrophes split words. An ordinal
+    in digits reads as its word ("the 2nd can" as "the second can"): people write both,
+    and split at the digits it would be two words the listener never learnt."""
+    text = _ORDINAL.sub(lambda m: ORDINALS[int(m[1])] if int(m[1]) < len(ORDINALS)
+                        else m[0], sentence.lower())
+    return _WORD.findall(text)[:MAX_TOKENS] or ["<empty>"]
 
 
 # Sounds people make while they think of the next word; never an object, box or place.
