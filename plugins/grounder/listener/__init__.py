@@ -78,7 +78,7 @@ class ListenerGrounder:
         from plugins.grounder.listener.sentence import SentenceEncoderError, model_dir
         from plugins.grounder.listener.text import without_hesitations
 
-        self.typed = without_hesitations if drop_hesitations else None
+        self.as_typed = without_hesitations if drop_hesitations else None
 
         if similarity is not None:
             try:  # refused now, not at the first unknown word mid-run
@@ -100,8 +100,8 @@ class ListenerGrounder:
                         detections: list[Detection]) -> Grounding:
         if isinstance(sentences, str):
             sentences = [sentences]
-        if self.typed is not None:
-            sentences = [self.typed(s) for s in sentences]
+        if self.as_typed is not None:
+            sentences = [self.as_typed(s) for s in sentences]
         objects, boxes = self.listener.ground(list(sentences), frame.rgb, frame.depth,
                                               [d.box.as_list() for d in detections])
         return Grounding(object_scores=tuple(objects),
