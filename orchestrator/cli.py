@@ -141,6 +141,9 @@ def build_parser() -> argparse.ArgumentParser:
                           help="target ambiguity margin (default: the config's dialogue)")
     evaluate.add_argument("--box-margin", type=float, metavar="M",
                           help="destination ambiguity margin (default: the config's dialogue)")
+    evaluate.add_argument("--misses", metavar="DIR",
+                          help="write a picture of every instruction it got wrong (at first "
+                               "try, after the answers, or the box) into DIR")
     evaluate.add_argument("--quiet", action="store_true", help="no progress bar")
     evaluate.set_defaults(func=cmd_eval)
 
@@ -470,8 +473,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
     config = evaluation.eval_config(args.config, args.plugins, args.object_margin,
                                     args.box_margin)
     scenarios = evaluation.load_scenarios(args.scenarios)
-    result = evaluation.evaluate(scenarios, config, progress=not args.quiet)
+    misses = Path(args.misses) if args.misses else None
+    result = evaluation.evaluate(scenarios, config, progress=not args.quiet, misses=misses)
     print(evaluation.format_tables(result))
+    if misses is not None:
+        print(f"{result.pictures} picture{'' if result.pictures == 1 else 's'} of misses in "
+              f"{misses}/ (green: the target's true box; amber: the candidates, 1 chosen; "
+              "red: the choice, when wrong)")
     if args.json:
         evaluation.write_json(args.json, result)
     return EXIT_OK

@@ -23,6 +23,7 @@ import numpy as np
 from orchestrator.app import build_plugins, build_scene
 from orchestrator.config import Config, DialogueConfig, PluginChoice, load_config
 from orchestrator.errors import SaypickError
+from orchestrator.pictures import is_miss, write_miss
 from orchestrator.progress import ProgressBar
 from orchestrator.registry import PluginRegistry, Plugins
 from orchestrator.scenario import load_scenario, protocol_answer
@@ -293,6 +294,7 @@ class EvalResult:
     ranked: bool = False  # the detector gave a ranking of its own (detector_rank)
     plugins: dict[str, str] = field(default_factory=dict)  # kind -> name
     dialogue: DialogueConfig = field(default_factory=DialogueConfig)
+    pictures: int = 0  # of misses written (evaluate's `misses`)
 
     def as_json(self) -> dict[str, Any]:
         return {**self.summary, "records": self.records}
@@ -332,15 +334,22 @@ def summarize(records: list[dict[str, Any]], unique: list[bool], ap50: float | N
 
 
 def evaluate(scenarios: Sequence[Scenario], config: Config, progress: bool = False,
-             registry: PluginRegistry | None = None) -> EvalResult:
-    """Score every instruction of every scenario; see the module docstring."""
+             registry: PluginRegistry | None = None, misses: Path | None = None
+             ) -> EvalResult:
+    """Score every instruction of every scenario; see the module docstring. `misses`: a
+    folder to write a picture of every instruction got wrong into (pictures.py)."""
+    if misses is not None:
+        try:
+            misses.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise SaypickError(f"--misses {misses}: cannot make this folder ({exc})") from exc
     plugins = build_plugins(config, registry, kinds=EVAL_KINDS)
     bar = ProgressBar(len(scenarios), "eval", unit="scene") if progress else None
     records: list[dict[str, Any]] = []
     unique: list[bool] = []
     latencies: list[float] = []
     frames_detected, frames_truth, frames_ignored = [], [], []
-    found, boxes, ranked = 0, 0, False
+    found, boxes, ranked, pictures = 0, 0, False, 0
     try:
         for done, scenario in enumerate(scenarios, start=1):
             seen = observe(plugins, scenario)
@@ -352,8 +361,12 @@ def evaluate(scenarios: Sequence[Scenario], config: Config, progress: bool = Fal
             ranked = ranked or seen.ranking is not seen.detections
             found += sum(any(d.box.iou(BBox(*map(float, truth))) >= IOU_RIGHT
                              for d in seen.detections) for truth in objects)
-            for spec in scenario.instructions:
+            for number, spec in enumerate(scenario.instructions, start=1):
                 record, ground_ms = evaluate_instruction(plugins, seen, spec, config.dialogue)
+                if misses is not None and is_miss(record):
+                    write_miss(misses, scenario.name, number, seen.frame.rgb,
+                               [d.box.as_list() for d in seen.detections], record)
+                    pictures += 1
                 records.append(record)
                 unique.append(not spec.answers)
                 latencies.append(seen.detect_ms + ground_ms)
@@ -378,6 +391,7 @@ def evaluate(scenarios: Sequence[Scenario], config: Config, progress: bool = Fal
         unique=sum(unique),
         plugins={kind: config.plugins[kind].name for kind in EVAL_KINDS},
         dialogue=config.dialogue,
+        pictures=pictures,
     )
 
 

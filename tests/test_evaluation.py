@@ -115,6 +115,28 @@ def test_eval_figures_are_the_records_summed_up(tmp_path: Path) -> None:
     assert 0 < p50 <= p95
 
 
+def test_every_miss_gets_a_picture_and_nothing_else_does(tmp_path: Path) -> None:
+    import cv2
+
+    scenario = tmp_path / "misses.yaml"
+    scenario.write_text(TWO_THINGS.replace("name: two-things", "name: misses").replace(
+        "instructions:\n", "instructions:\n"
+        "  - text: \"put the blue book into the top right box\"\n"
+        "    target: red_can\n"
+        "    destination: tr\n"))  # describes the book: the red can is missed by design
+    folder = tmp_path / "misses"
+    out = eval_cli(str(scenario), "--plugins", ORACLE_LEXICAL, "--misses", str(folder))
+    assert out.returncode == 0, out.stderr
+    assert "1 picture of misses in" in out.stdout
+    assert sorted(p.name for p in folder.iterdir()) == ["misses-001.png"]
+    picture = cv2.imread(str(folder / "misses-001.png"))
+    assert picture is not None and picture.shape[0] > picture.shape[1]  # frame + caption
+    taken = tmp_path / "a-file"
+    taken.write_text("")
+    out = eval_cli(str(scenario), "--plugins", ORACLE_LEXICAL, "--misses", str(taken))
+    assert out.returncode == 2 and "--misses" in out.stderr and "a-file" in out.stderr
+
+
 def test_rates_over_nothing_are_null_and_margins_come_from_the_command_line(
         tmp_path: Path) -> None:
     folder = tmp_path / "scenes"
