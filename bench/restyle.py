@@ -3,6 +3,7 @@
     python bench/restyle.py SCENARIO... --out out/restyled
     python bench/restyle.py SCENARIO... --out out/spoken --style spoken
     python bench/restyle.py SCENARIO... --out out/digits --style digits
+    python bench/restyle.py SCENARIO... --out out/terse --style terse
     saypick eval out/restyled --json out/eval-restyled.json
 
 People name things in ways no generator lists: "the crimson one", "the plushie", "the
@@ -12,9 +13,11 @@ vocabulary lacks (the table below). People also speak the way no one writes: the
 `spoken` style puts hesitations ("uh", "um", "you know,", "like") before about one word
 in six and says about one word in sixteen twice ("the the"), seeded, so the same files
 give the same rewording. The `digits` style writes ordinals in digits ("the 2nd can
-from the left"), which the generator spells out. Either way the files are written again
-under --out with the same scenes and ground truth; comparing a grounder on the original
-and rewritten files shows how much it depends on the generator's words and manner.
+from the left"), which the generator spells out, and the `terse` style writes each
+instruction as a note ("red can, in top right box": no request, verb or articles).
+Either way the files are written again under --out with the same scenes and ground
+truth; comparing a grounder on the original and rewritten files shows how much it
+depends on the generator's words and manner.
 """
 
 from __future__ import annotations
@@ -68,6 +71,25 @@ def in_digits(text: str) -> str:
     return _ORDINAL.sub(lambda m: DIGITS[m.group(1).lower()], text)
 
 
+_OPENER = re.compile(
+    r"^\W*((please|could you|can you|would you|hey|robot|now|okay|ok|i want you to|"
+    r"i need you to|go ahead and)\W+)*(pick up|grab|take|move|put|bring|place|get|drop|"
+    r"toss|throw|set|stick|shift|transfer|carry|lift|pack|stash|lay|chuck|relocate|dump|"
+    r"deposit)\s+", re.IGNORECASE)
+_AND_VERB = re.compile(r"\band\s+(put|move|place|drop|bring|stick|toss|throw|set|transfer|"
+                       r"shift|carry|stash|lay|chuck|relocate|dump|deposit|leave)\b",
+                       re.IGNORECASE)
+_FILLER_WORDS = re.compile(r"\b(the|a|an|it|please)\b\s*", re.IGNORECASE)
+
+
+def telegraph(text: str) -> str:
+    """The sentence as a note: "pick up the red can and put it in the top box" -> "red
+    can, in top box" (no request, no verb, no articles)."""
+    note = _AND_VERB.sub(",", _OPENER.sub("", text.strip()))
+    note = _FILLER_WORDS.sub("", note)
+    return re.sub(r"\s+([,.!?])", r"\1", re.sub(r"\s+", " ", note)).strip(" .,!?") or text
+
+
 def speak(text: str, seed: int = 0) -> str:
     """The sentence as someone might say it, hesitations and repeats included; the same
     text and seed give the same rewording."""
@@ -82,7 +104,7 @@ def speak(text: str, seed: int = 0) -> str:
     return " ".join(out)
 
 
-STYLES = {"synonyms": restyle, "spoken": speak, "digits": in_digits}
+STYLES = {"synonyms": restyle, "spoken": speak, "digits": in_digits, "terse": telegraph}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -93,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--style", choices=sorted(STYLES), default="synonyms",
                         help="synonyms: words the generator never uses (default); "
                              "spoken: hesitations and repeated words; digits: ordinals "
-                             "in digits (2nd)")
+                             "in digits (2nd); terse: no request, verb or articles")
     args = parser.parse_args(argv)
     rewrite = STYLES[args.style]
     try:

@@ -13,7 +13,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "examples" / "scenarios" / "demo.yaml"
 
 
-def test_restyled_files_keep_the_scene_and_reword_colours_and_nouns(tmp_path: Path) -> None:
+def test_restyled_files_keep_the_scene_and_each_style_rewrites_as_said(tmp_path: Path) -> None:
     done = subprocess.run([sys.executable, str(ROOT / "bench" / "restyle.py"), str(DEMO),
                            "--out", str(tmp_path)], capture_output=True, text=True, check=True)
     assert "1 files" in done.stdout
@@ -24,12 +24,14 @@ def test_restyled_files_keep_the_scene_and_reword_colours_and_nouns(tmp_path: Pa
     assert any(a.text != b.text for a, b in zip(after.instructions, before.instructions,
                                                  strict=True))
     sys.path.insert(0, str(ROOT / "bench"))
-    from restyle import in_digits, restyle
+    from restyle import in_digits, restyle, telegraph
 
     assert restyle("Can you put the red mug in the gray bin?") == \
         "Can you put the crimson tumbler in the slate bin?"  # destinations keep their words
     assert in_digits("the Second can from the left, not the first") == \
         "the 2nd can from the left, not the 1st"
+    assert telegraph("Could you pick up the red can and put it in the top right box?") == \
+        "red can, in top right box"
 
 
 def test_spoken_files_say_the_same_words_in_order_with_hesitations(tmp_path: Path) -> None:
