@@ -23,6 +23,25 @@ def training_device() -> torch.device:
     return torch.device("cpu")
 
 
+def fold_batch_norms(model: torch.nn.Module) -> torch.nn.Module:
+    """For inference only: every Conv2d followed by a BatchNorm2d in a Sequential becomes
+    one Conv2d that computes both (the norm's running statistics folded into the
+    weights), the norm an Identity. The same outputs to float rounding, one pass over
+    the feature map fewer per layer. The model must be in eval mode and stay there."""
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    if model.training:
+        raise ValueError("fold_batch_norms: the model is in training mode")
+    for module in model.modules():
+        if isinstance(module, torch.nn.Sequential):
+            for i in range(len(module) - 1):
+                conv, norm = module[i], module[i + 1]
+                if isinstance(conv, torch.nn.Conv2d) and isinstance(norm, torch.nn.BatchNorm2d):
+                    module[i] = fuse_conv_bn_eval(conv, norm)
+                    module[i + 1] = torch.nn.Identity()
+    return model
+
+
 def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
     """Write atomically: a run killed mid-save keeps the previous checkpoint."""
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -17,6 +17,7 @@ import torch
 
 import plugins.detector.ssd as ssd_plugin
 from orchestrator import cli
+from orchestrator.checkpoints import read_checkpoint
 from orchestrator.errors import PluginError
 from orchestrator.registry import PluginRegistry, Plugins
 from orchestrator.types import CameraFrame, CameraModel, Detection
@@ -311,14 +312,20 @@ def test_the_ranking_is_the_detections_without_the_score_cut(data_root: Path) ->
 
 
 def test_the_plugin_reads_a_frame_as_training_measures_it(data_root: Path) -> None:
-    """detect() builds its input standardized and decodes only the boxes above the cut:
-    shortcuts that must not change a box from the plain path training's AP50 takes."""
-    loaded = SSDObjectnessDetector({}).detector  # the shipped model
+    """detect() builds its input standardized, runs the network with its batch norms
+    folded into the convolutions and decodes only the boxes above the cut: shortcuts
+    that must not change a box from the plain path training's AP50 takes."""
+    plugin = SSDObjectnessDetector({})  # the shipped model
+    loaded = plugin.detector
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in loaded.model.modules())
+    data = read_checkpoint(plugin.checkpoint, "ssd-objectness", CHECKPOINT_FORMAT)
+    network = SSDObjectness(DetectorConfig.from_dict(data["config"]))
+    network.load_state_dict(data["model"])
     frame = _frame(data_root)
     side = loaded.config.image_size
     plain = network_input(image_tensor(frame.rgb, side)[None],
                           depth_tensor(frame.depth, side)[None])
-    boxes, scores = predict(loaded.model, loaded.anchor_boxes, plain, 0.05, 0.5, 100)[0]
+    boxes, scores = predict(network.eval(), loaded.anchor_boxes, plain, 0.05, 0.5, 100)[0]
     found = loaded.detect(frame.rgb, 0.05, 0.5, depth=frame.depth)
     assert len(found) == len(boxes) > 5
     height, width = frame.rgb.shape[:2]

@@ -12,14 +12,14 @@ import pytest
 import torch
 
 from orchestrator.app import build_plugins
-from orchestrator.checkpoints import resume_path
+from orchestrator.checkpoints import read_checkpoint, resume_path
 from orchestrator.config import load_config
 from orchestrator.types import BBox, CameraFrame, Detection
 from plugins.grounder.listener import ListenerGrounder
 from plugins.grounder.listener.colours import colour_alias
 from plugins.grounder.listener.distill import Teachers, ranking_loss
-from plugins.grounder.listener.inference import first_reading
-from plugins.grounder.listener.model import Listener, ListenerConfig
+from plugins.grounder.listener.inference import LoadedListener, first_reading
+from plugins.grounder.listener.model import CHECKPOINT_FORMAT, Listener, ListenerConfig
 from plugins.grounder.listener.neighbours import WordNeighbours, one_edit_apart
 from plugins.grounder.listener.text import (
     Vocabulary,
@@ -361,6 +361,22 @@ def test_the_shipped_model_scores_every_detection_and_clarifications_add_up(
                        np.add(first.object_scores, reply.object_scores), atol=1e-5)
     assert set(first.destination_scores) == {"tl", "tr", "bl", "br"}
     assert sum(first.destination_scores.values()) == pytest.approx(1.0, abs=1e-5)
+
+
+def test_the_loaded_listener_folds_its_batch_norms_without_changing_a_score(
+        shipped: ListenerGrounder, generated_scenes: Path) -> None:
+    frame, detections, _ = _frame_and_boxes(generated_scenes)
+    member = shipped.listener.members[0]
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in member.model.modules())
+    data = read_checkpoint(SHIPPED, "listener", CHECKPOINT_FORMAT)
+    network = Listener(ListenerConfig(**data["config"]))
+    network.load_state_dict(data["model"])
+    plain = LoadedListener(network.eval(), member.vocab, member.meta)
+    boxes = [d.box.as_list() for d in detections]
+    folded = member.ground(["the red thing"], frame.rgb, frame.depth, boxes)
+    unfolded = plain.ground(["the red thing"], frame.rgb, frame.depth, boxes)
+    assert np.allclose(folded[0], unfolded[0], atol=1e-5)
+    assert np.allclose(folded[1], unfolded[1], atol=1e-5)
 
 
 def test_grounding_the_same_frame_again_gives_what_a_fresh_frame_gives(

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import torch
 
-from orchestrator.checkpoints import read_checkpoint
+from orchestrator.checkpoints import fold_batch_norms, read_checkpoint
 from orchestrator.imaging import height_map
 from plugins.detector.ssd import OPTION_DEFAULTS as DEFAULTS  # the plugin's, in one place
 from plugins.detector.ssd.model import (
@@ -156,6 +156,7 @@ class LoadedDetector:
         # channels-last: on a CPU the network reads one frame about a quarter faster
         # (the same boxes and scores to 1e-5)
         model.eval().to(device, memory_format=torch.channels_last)
+        fold_batch_norms(model)
         meta = {k: data.get(k) for k in ("epoch", "epochs", "history", "options")}
         return cls(model, config, anchors(config), torch.device(device), meta)
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from orchestrator.checkpoints import read_checkpoint
+from orchestrator.checkpoints import fold_batch_norms, read_checkpoint
 from orchestrator.imaging import height_map
 from plugins.grounder.listener.colours import colour_alias
 from plugins.grounder.listener.features import SceneFeatures, crops, scene_features
@@ -99,7 +99,7 @@ class LoadedListener:
         data = read_checkpoint(path, "listener", CHECKPOINT_FORMAT)
         model = Listener(ListenerConfig(**data["config"]))
         model.load_state_dict(data["model"])
-        model.eval()
+        fold_batch_norms(model.eval())
         model.cnn.channels_last()
         meta = {k: data.get(k) for k in ("epoch", "epochs", "history", "options")}
         encoder = shared_encoder() if model.config.sentence_dim else None
