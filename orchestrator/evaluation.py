@@ -337,7 +337,7 @@ def evaluate(scenarios: Sequence[Scenario], config: Config, progress: bool = Fal
              registry: PluginRegistry | None = None, misses: Path | None = None
              ) -> EvalResult:
     """Score every instruction of every scenario; see the module docstring. `misses`: a
-    folder to write a picture of every instruction got wrong into (pictures.py)."""
+    folder to write a picture of every instruction it got wrong into (pictures.py)."""
     if misses is not None:
         try:
             misses.mkdir(parents=True, exist_ok=True)

@@ -12,6 +12,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from orchestrator.errors import SaypickError
+
 GREY, GREEN, RED, AMBER = (150, 150, 150), (60, 200, 60), (40, 40, 230), (0, 190, 255)  # BGR
 LINE_PX = 18
 FONT = cv2.FONT_HERSHEY_SIMPLEX
@@ -77,8 +79,8 @@ def picture_name(scenario: str, number: int) -> str:
 
 def write_miss(folder: Path, scenario: str, number: int, rgb: np.ndarray,
                boxes: list[list[float]], record: dict[str, Any]) -> Path:
-    folder.mkdir(parents=True, exist_ok=True)
+    """The picture of a scenario's instruction `number` (from 1), in an existing folder."""
     path = folder / picture_name(scenario, number)
     if not cv2.imwrite(str(path), miss_picture(rgb, boxes, record)):
-        raise OSError(f"could not write {path}")
+        raise SaypickError(f"--misses: could not write {path}")
     return path
