@@ -71,22 +71,21 @@ def in_digits(text: str) -> str:
     return _ORDINAL.sub(lambda m: DIGITS[m.group(1).lower()], text)
 
 
+VERBS = ("pick up", "grab", "take", "move", "put", "bring", "place", "get", "drop", "toss",
+         "throw", "set", "stick", "shift", "transfer", "carry", "lift", "pack", "stash",
+         "lay", "chuck", "relocate", "dump", "deposit", "leave")
 _OPENER = re.compile(
     r"^\W*((please|could you|can you|would you|hey|robot|now|okay|ok|i want you to|"
-    r"i need you to|go ahead and)\W+)*(pick up|grab|take|move|put|bring|place|get|drop|"
-    r"toss|throw|set|stick|shift|transfer|carry|lift|pack|stash|lay|chuck|relocate|dump|"
-    r"deposit)\s+", re.IGNORECASE)
-_AND_VERB = re.compile(r"\band\s+(put|move|place|drop|bring|stick|toss|throw|set|transfer|"
-                       r"shift|carry|stash|lay|chuck|relocate|dump|deposit|leave)\b",
-                       re.IGNORECASE)
-_FILLER_WORDS = re.compile(r"\b(the|a|an|it|please)\b\s*", re.IGNORECASE)
+    r"i need you to|go ahead and)\W+)*(" + "|".join(VERBS) + r")\s+", re.IGNORECASE)
+_AND_VERB = re.compile(r"\band\s+(" + "|".join(VERBS) + r")\b", re.IGNORECASE)
+_SMALL_WORDS = re.compile(r"\b(the|a|an|it|please)\b\s*", re.IGNORECASE)
 
 
 def telegraph(text: str) -> str:
     """The sentence as a note: "pick up the red can and put it in the top box" -> "red
     can, in top box" (no request, no verb, no articles)."""
     note = _AND_VERB.sub(",", _OPENER.sub("", text.strip()))
-    note = _FILLER_WORDS.sub("", note)
+    note = _SMALL_WORDS.sub("", note)
     return re.sub(r"\s+([,.!?])", r"\1", re.sub(r"\s+", " ", note)).strip(" .,!?") or text
 
 
