@@ -469,6 +469,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from orchestrator import evaluation
+    from orchestrator.pictures import is_miss
 
     config = evaluation.eval_config(args.config, args.plugins, args.object_margin,
                                     args.box_margin)
@@ -477,7 +478,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     result = evaluation.evaluate(scenarios, config, progress=not args.quiet, misses=misses)
     print(evaluation.format_tables(result))
     if misses is not None:
-        print(f"{result.pictures} picture{'' if result.pictures == 1 else 's'} of misses in "
+        pictures = sum(map(is_miss, result.records))  # evaluate() drew one for each
+        print(f"{pictures} picture{'' if pictures == 1 else 's'} of misses in "
               f"{misses}/ (green: the target's true box; amber: the candidates, 1 chosen; "
               "red: the choice, when wrong)")
     if args.json:

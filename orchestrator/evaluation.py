@@ -294,7 +294,6 @@ class EvalResult:
     ranked: bool = False  # the detector gave a ranking of its own (detector_rank)
     plugins: dict[str, str] = field(default_factory=dict)  # kind -> name
     dialogue: DialogueConfig = field(default_factory=DialogueConfig)
-    pictures: int = 0  # of misses written (evaluate's `misses`)
 
     def as_json(self) -> dict[str, Any]:
         return {**self.summary, "records": self.records}
@@ -349,7 +348,7 @@ def evaluate(scenarios: Sequence[Scenario], config: Config, progress: bool = Fal
     unique: list[bool] = []
     latencies: list[float] = []
     frames_detected, frames_truth, frames_ignored = [], [], []
-    found, boxes, ranked, pictures = 0, 0, False, 0
+    found, boxes, ranked = 0, 0, False
     try:
         for done, scenario in enumerate(scenarios, start=1):
             seen = observe(plugins, scenario)
@@ -366,7 +365,6 @@ def evaluate(scenarios: Sequence[Scenario], config: Config, progress: bool = Fal
                 if misses is not None and is_miss(record):
                     write_miss(misses, scenario.name, number, seen.frame.rgb,
                                [d.box.as_list() for d in seen.detections], record)
-                    pictures += 1
                 records.append(record)
                 unique.append(not spec.answers)
                 latencies.append(seen.detect_ms + ground_ms)
@@ -391,7 +389,6 @@ def evaluate(scenarios: Sequence[Scenario], config: Config, progress: bool = Fal
         unique=sum(unique),
         plugins={kind: config.plugins[kind].name for kind in EVAL_KINDS},
         dialogue=config.dialogue,
-        pictures=pictures,
     )
 
 
