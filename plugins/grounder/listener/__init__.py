@@ -24,6 +24,11 @@ above 0.5), the product over all sentences. Options:
   installs.
 * `neighbour_similarity` — how close (cosine of the encoder's vectors, 0 to 1) the
   nearest learnt word must be to stand in for an unknown one; default 0.55.
+* `read_ranks` — read an ordinal ("the second can from the left", "the leftmost cup",
+  "the upper one of the two") as a rank along that side of the picture among the
+  candidates the rest of the sentence fits, rather than leaving the counting to the
+  network, which reads ranks worst of all (`ranks.py`); where the two readings disagree
+  the robot asks. Default true.
 * `drop_hesitations` — leave hesitation sounds ("uh", "um", "er", "hmm") and "you know"
   out of every sentence, and keep a small word said twice in a row ("the the") once, as
   spoken instructions carry them and the typed ones the listener learnt from do not
@@ -44,6 +49,7 @@ from plugins.grounder.listener.neighbours import DEFAULT_SIMILARITY
 
 OPTION_DEFAULTS: dict[str, Any] = {"checkpoint": "models/grounder.pt", "colour_names": True,
                                    "word_neighbours": True, "drop_hesitations": True,
+                                   "read_ranks": True,
                                    "neighbour_similarity": DEFAULT_SIMILARITY}
 TRAIN_HINT = ("saypick train grounder --data data --out models/grounder.pt "
               "(after `saypick data generate --split train` and `--split val`)")
@@ -59,6 +65,7 @@ class ListenerGrounder:
         reject_unknown(owner, options, OPTION_DEFAULTS)
         colour_names = flag_option(owner, options, OPTION_DEFAULTS, "colour_names")
         drop_hesitations = flag_option(owner, options, OPTION_DEFAULTS, "drop_hesitations")
+        read_ranks = flag_option(owner, options, OPTION_DEFAULTS, "read_ranks")
         similarity: float | None = number_option(owner, options, OPTION_DEFAULTS,
                                                  "neighbour_similarity", 0.0, 1.0)
         if not flag_option(owner, options, OPTION_DEFAULTS, "word_neighbours"):
@@ -90,7 +97,8 @@ class ListenerGrounder:
         members = []
         for path in self.checkpoints:
             try:
-                members.append(LoadedListener.from_checkpoint(path, colour_names, similarity))
+                members.append(LoadedListener.from_checkpoint(path, colour_names, similarity,
+                                                              read_ranks))
             except (OSError, RuntimeError, KeyError, ValueError) as exc:
                 raise ValueError(f"{owner}: cannot load {path}: {exc}") from exc
         self.listener = ListenerEnsemble(members)

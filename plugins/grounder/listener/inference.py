@@ -21,6 +21,7 @@ from plugins.grounder.listener.model import (
     collate,
 )
 from plugins.grounder.listener.neighbours import WordNeighbours
+from plugins.grounder.listener.ranks import lead_with, pick_by_rank, rank_phrase
 from plugins.grounder.listener.sentence import SentenceEncoder, shared_encoder
 from plugins.grounder.listener.text import Vocabulary
 
@@ -84,18 +85,21 @@ class LoadedListener:
     meta: dict
     # the pretrained sentence encoder, where the listener was trained with one
     sentences: SentenceEncoder | None = None
+    # read "the second can from the left" as a rank among "the can"s (ranks.py)
+    read_ranks: bool = True
     # The last frame's candidate features and vectors: a clarification grounds the same
     # frame and boxes again with one more sentence, and these are most of the cost.
     _seen: _Seen | None = field(default=None, repr=False)
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, colour_names: bool = True,
-                        neighbour_similarity: float | None = None) -> LoadedListener:
+                        neighbour_similarity: float | None = None,
+                        read_ranks: bool = True) -> LoadedListener:
         """`colour_names`: read a colour name it never learnt as its palette colour's
         word (colours.py); `neighbour_similarity`: read another word it never learnt as
-        the learnt word nearest in meaning, when at least this close (neighbours.py).
-        The plugin does both by default; with neither, the words are read exactly as in
-        training."""
+        the learnt word nearest in meaning, when at least this close (neighbours.py);
+        `read_ranks`: read an ordinal as a rank along a side (ranks.py). The plugin does
+        all three by default; with none, sentences are read exactly as in training."""
         data = read_checkpoint(path, "listener", CHECKPOINT_FORMAT)
         model = Listener(ListenerConfig(**data["config"]))
         model.load_state_dict(data["model"])
@@ -107,7 +111,7 @@ class LoadedListener:
         if neighbour_similarity is not None:
             readers.append(WordNeighbours(data["vocab"], neighbour_similarity))
         vocab = Vocabulary(data["vocab"], aliases=first_reading(readers) if readers else None)
-        return cls(model, vocab, meta, encoder)
+        return cls(model, vocab, meta, encoder, read_ranks)
 
     @torch.no_grad()
     def ground(self, sentences: list[str], rgb: np.ndarray, depth: np.ndarray,
@@ -121,11 +125,23 @@ class LoadedListener:
             return [], [0.25] * 4
         seen = self._read(rgb, depth, boxes, read)
         features, batch = seen.features, seen.batch
-        ids, grams = self.vocab.encode(sentences)
-        vectors = self.sentences.encode(sentences) if self.sentences is not None else None
+        phrases = [rank_phrase(s) for s in sentences] if self.read_ranks else []
+        ranked = [(i, p) for i, p in enumerate(phrases) if p is not None]
+        # each ranked sentence is scored again without its rank words: that is its group
+        texts = sentences + [p.rest for _, p in ranked]
+        ids, grams = self.vocab.encode(texts)
+        vectors = self.sentences.encode(texts) if self.sentences is not None else None
         scores = self.model.scores(batch, ids[None], grams[None], seen.encoded,
-                                   vectors[None] if vectors is not None else None)[0]  # (S, N)
-        total = scores.sum(0)
+                                   vectors[None] if vectors is not None else None)[0]
+        scores, rests = scores[:len(sentences)].numpy(), scores[len(sentences):].numpy()
+        for (i, phrase), rest in zip(ranked, rests, strict=True):
+            picked = pick_by_rank(phrase, rest, scores[i], np.asarray(boxes, np.float32))
+            if picked is not None:
+                scores[i] = lead_with(scores[i], *picked)
+        ids, grams = ids[:len(sentences)], grams[:len(sentences)]
+        if vectors is not None:
+            vectors = vectors[:len(sentences)]
+        total = torch.from_numpy(scores.sum(0))
         best = int(total.argmax())
         where = features.quadrant[best].repeat(len(sentences))
         probs = torch.softmax(self.model.destination_logits(ids, grams, where, vectors), -1)

@@ -1,0 +1,282 @@
+"""Ordinals read as a rank along a side, outside the network.
+
+"The second can from the left", "the leftmost cup", "the upper one of the two": each
+names a group (the cans, the cups, the two things said before) and a place in the order
+of that group along one side of the picture. The listener's network reads the group
+well and the rank poorly: it has to count objects on one side of each candidate inside
+one fused vector, and ordinals are its weakest kind of instruction (docs/grounder.md,
+"Ranks, read outside the network"). So the rank is read here instead:
+
+1. `rank_phrase` finds the rank words in a sentence and returns the sentence without
+   them ("the can" for "the second can from the left");
+2. the network scores that shorter sentence; the candidates within `window` of its best
+   score are the group (a second box on one object is left out);
+3. `pick_by_rank` sorts the group along the side and takes the one at the rank, or
+   a neighbour in the order where the network's reading of the whole sentence prefers
+   it by more than the cost of the place it is off;
+4. `lead_with` puts the pick first; only just where the network's own best, or the one
+   standing at the rank, is another candidate, so the robot asks about the two.
+
+Sides are the camera picture's: left and right across it, top (the back of the boxes,
+away from the robot) and bottom (the front) up and down it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from plugins.grounder.listener.neighbours import one_edit_apart
+from plugins.grounder.listener.text import HESITATIONS, tokenize
+
+RANK_WINDOW = 0.1  # the group: within this of the best score (the training margin)
+PLACE_COST = 0.05  # per place from the rank: one place off weighs as the asking margin
+DUPLICATE_IOU = 0.5  # a box overlapping a better-scored one this much is the same object
+
+RANKS = {"first": 1, "second": 2, "third": 3, "fourth": 4, "fifth": 5, "last": -1}
+SIDES = {"left": "left", "right": "right", "top": "top", "bottom": "bottom",
+         "back": "top", "front": "bottom", "upper": "top", "lower": "bottom",
+         "far": "top", "near": "bottom"}
+# "leftmost", and "left most" / "left-most" as the tokenizer splits them
+EXTREMES = {"leftmost": "left", "rightmost": "right", "topmost": "top",
+            "uppermost": "top", "bottommost": "bottom", "lowermost": "bottom",
+            "frontmost": "bottom", "backmost": "top"}
+NEAREST = frozenset({"furthest", "farthest", "nearest", "closest"})
+FROM_SIDE_WORDS = frozenset({"side", "end", "edge", "hand", "wall"})
+COUNTING = frozenset({"counting", "starting", "going", "numbering"})
+HEAD_WORDS = 8  # at most this many words between the ordinal and its "from the left"
+# after "the left one" these mean a group was named ("of the two"), and go with it
+GROUP_TAIL = ("of", "the", "two", "three", "them", "those", "these", "both")
+# after "the left" these make it a box's name or a relation, not a side of the picture
+NOT_A_SIDE_AFTER = frozenset({"of", "box", "boxes", "bin", "bins", "container",
+                              "containers", "crate", "crates", "tray", "trays", "basket",
+                              "baskets", "tote", "corner", "compartment", "section", "part",
+                              "half", "area", "quadrant", "one"})
+# words that end a noun phrase: "the upper one of the two in the box", "... and put it"
+PHRASE_ENDS = frozenset({"and", "in", "into", "to", "onto", "inside", "from", "at", "on",
+                         "then", "please", "over", "near", "by", "next", "so"})
+# An ordinal's head holds none of these: in "first take the cup from the left" the
+# "first" orders the actions, not the cups.
+NOT_IN_HEAD = frozenset({"the", "a", "an", "this", "that", "it", "them", "and", "then"})
+# sounds and fillers that may stand between a side and what follows it when said
+FILLERS = HESITATIONS | {"like", "you", "know"}
+# before "the one on the left" these make it a box's name, not an object's
+INTO = frozenset({"in", "into", "to", "onto", "inside"})
+
+
+@dataclass(frozen=True)
+class RankPhrase:
+    rank: int  # 1-based from `side`; -1 is the last, -2 the one before; 0 the middle
+    side: str  # left, right, top or bottom of the picture
+    rest: str  # the sentence without its rank words
+
+
+def _is(word: str, meant: str) -> bool:
+    """`word` is `meant`, or a misspelling of it one letter off ("frm", "bototm")."""
+    return word == meant or (len(meant) >= 4 and one_edit_apart(word, meant))
+
+
+def _side_at(tokens: list[str], i: int, fuzzy: bool = False) -> tuple[str, int] | None:
+    """The side named at tokens[i:] ("the left", "left", "the left hand side") and the
+    index just past it; None where the words go on to name a box ("from the top left
+    box", "the left bin") or a relation ("on top of the mug", "at the back of").
+    `fuzzy`: a side one letter off counts, where nothing else could stand there."""
+    if i < len(tokens) and tokens[i] == "the":
+        i += 1
+    if i >= len(tokens):
+        return None
+    named = [s for s in SIDES if s not in ("far", "near") and (
+        tokens[i] == s or (fuzzy and _is(tokens[i], s)))]
+    if not named:
+        return None
+    side = SIDES[named[0]]
+    i += 1
+    while i < len(tokens) and tokens[i] in FROM_SIDE_WORDS:
+        i += 1
+    # what follows, past more sides ("the top right box"; but "from the bottom right next
+    # to the mug") and fillers ("at the top, like, of the bin")
+    after = i
+    while after < len(tokens) and (tokens[after] in FILLERS or tokens[after] in FROM_SIDE_WORDS
+                                   or tokens[after] in SIDES
+                                   and tokens[after] not in ("far", "near")):
+        after += 1
+    if after < len(tokens) and tokens[after] in NOT_A_SIDE_AFTER:
+        return None
+    return side, i
+
+
+def _rank_at(tokens: list[str], i: int) -> tuple[int, int] | None:
+    """The rank named at tokens[i] ("second", "last", "second to last", "penultimate")
+    and the index just past its words."""
+    if tokens[i] == "penultimate":
+        return -2, i + 1
+    if tokens[i] == "second" and tokens[i + 1:i + 3] == ["to", "last"]:
+        return -2, i + 3
+    if tokens[i] == "second" and tokens[i + 1:i + 2] == ["last"]:
+        return -2, i + 2
+    return (RANKS[tokens[i]], i + 1) if tokens[i] in RANKS else None
+
+
+def _ordinal_from(tokens: list[str]) -> RankPhrase | None:
+    """"the second (big red can) from the left (side)", "the 3rd one counting from the
+    right", "the first can on the left": the ordinal, its head, and the side after
+    "from" (or "on")."""
+    for i in range(len(tokens)):
+        named = _rank_at(tokens, i)
+        if named is None:
+            continue
+        rank, head = named
+        for j in range(head, min(len(tokens), head + 1 + HEAD_WORDS)):
+            if tokens[j] in NOT_IN_HEAD:
+                break
+            if not (_is(tokens[j], "from") or tokens[j] == "on"):
+                continue
+            found = _side_at(tokens, j + 1, fuzzy=tokens[j] != "on")
+            if found is None:
+                break
+            side, end = found
+            start = j - 1 if tokens[j - 1] in COUNTING else j
+            rest = tokens[:i] + tokens[head:start] + tokens[end:]
+            return RankPhrase(rank, side, " ".join(rest))
+    return None
+
+
+def _middle(tokens: list[str]) -> RankPhrase | None:
+    """"the middle one (of the three)": the group's middle member along the picture's
+    width (rank 0). Not "the one in the middle", which is mostly the middle of its box."""
+    for i in range(len(tokens) - 2):
+        if tokens[i] != "the" or (i > 0 and tokens[i - 1] in INTO):
+            continue
+        if tokens[i + 1] in ("middle", "centre", "center") and tokens[i + 2] == "one":
+            rest = tokens[:i] + _without_one(tokens, i + 3)
+            return RankPhrase(0, "left", " ".join(rest))
+    return None
+
+
+def _extreme(tokens: list[str]) -> RankPhrase | None:
+    """"the leftmost cup", "the left-most cup", "the cup furthest to the right", "the
+    can on the far left"."""
+    for i, word in enumerate(tokens):
+        if word in EXTREMES:
+            return RankPhrase(1, EXTREMES[word], " ".join(tokens[:i] + tokens[i + 1:]))
+        if (word == "most" and i > 0 and tokens[i - 1] in SIDES
+                and tokens[i - 1] not in ("far", "near")):
+            rest = tokens[:i - 1] + tokens[i + 1:]
+            return RankPhrase(1, SIDES[tokens[i - 1]], " ".join(rest))
+        # "furthest (to the) right", "most to the left", "nearest the front", "closest
+        # to the back wall"; and "on the far left", which starts two words earlier
+        start = i - 2 if word == "far" and tokens[max(0, i - 2):i] == ["on", "the"] else i
+        if word in NEAREST or (word == "most" and tokens[i + 1:i + 2] == ["to"]) or start < i:
+            j = i + 1
+            if j < len(tokens) and tokens[j] == "to":
+                j += 1
+            found = _side_at(tokens, j)
+            if found is not None:
+                side, end = found
+                return RankPhrase(1, side, " ".join(tokens[:start] + tokens[end:]))
+    return None
+
+
+def _without_one(tokens: list[str], end: int) -> list[str]:
+    """What stands for the group after "the upper one" (tokens[end:] follow it): nothing
+    after the group's name ("the purple can, the upper one of the two"), the noun
+    named after it ("the upper one of the two cans" -> "the cans"), or "the one"."""
+    tail = end
+    while tail < len(tokens) and tokens[tail] in GROUP_TAIL:
+        tail += 1
+    if tail == end or tokens[tail - 1] in ("of", "the"):
+        return ["the", "one", *tokens[end:]]  # "the upper one", "the left one of the cans"
+    if tail < len(tokens) and tokens[tail] not in PHRASE_ENDS:
+        return ["the", *tokens[tail:]]
+    return tokens[tail:]
+
+
+def _the_side_one(tokens: list[str]) -> RankPhrase | None:
+    """"the upper one (of the two)", "the one on the (far) left": the side's first,
+    unless the phrase is where the object goes ("put it in the one on the left")."""
+    for i in range(len(tokens) - 2):
+        if tokens[i] != "the" or (i > 0 and tokens[i - 1] in INTO):
+            continue
+        if tokens[i + 1] in SIDES and tokens[i + 2] == "one":
+            rest = tokens[:i] + _without_one(tokens, i + 3)
+            return RankPhrase(1, SIDES[tokens[i + 1]], " ".join(rest))
+        if tokens[i + 1] == "one" and tokens[i + 2] in ("on", "at"):
+            j = i + 3
+            if j < len(tokens) and tokens[j] == "the":
+                j += 1
+            if j < len(tokens) and tokens[j] == "far":
+                j += 1
+            found = _side_at(tokens, j)
+            if found is not None:
+                side, end = found
+                rest = tokens[:i + 2] + tokens[end:]  # "the one" stands for the group
+                return RankPhrase(1, side, " ".join(rest))
+    return None
+
+
+def rank_phrase(sentence: str) -> RankPhrase | None:
+    """The rank a sentence names among a group, or None when it names none. Box names
+    ("the top left box") and relations ("left of the mug") are not ranks."""
+    tokens = tokenize(sentence)
+    for reader in (_ordinal_from, _extreme, _the_side_one, _middle):
+        found = reader(tokens)
+        if found is not None and found.rest:
+            return found
+    return None
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    x = max(0.0, min(a[0] + a[2], b[0] + b[2]) - max(a[0], b[0]))
+    y = max(0.0, min(a[1] + a[3], b[1] + b[3]) - max(a[1], b[1]))
+    inter = x * y
+    union = a[2] * a[3] + b[2] * b[3] - inter
+    return inter / union if union > 0 else 0.0
+
+
+def pick_by_rank(phrase: RankPhrase, rest_scores: np.ndarray, scores: np.ndarray,
+                 boxes: np.ndarray, window: float = RANK_WINDOW,
+                 place_cost: float = PLACE_COST) -> tuple[int, int] | None:
+    """The candidate the phrase means, and the one standing at its rank, among the
+    group: those scoring within `window` of the best for the sentence without its rank
+    words (`rest_scores`). Each member's score for the whole sentence (`scores`) less
+    `place_cost` per place it stands from the rank decides the first, so the network's
+    reading mends a near miss in the order (a box half over an object, a member the
+    window let in). Boxes are [x, y, w, h] pixels. None when the group is too small for
+    the rank."""
+    order = np.argsort(-rest_scores)
+    group: list[int] = []
+    for i in order:
+        if rest_scores[i] < rest_scores[order[0]] - window:
+            break
+        if all(_iou(boxes[i], boxes[j]) < DUPLICATE_IOU for j in group):
+            group.append(int(i))
+    if len(group) < max(2, abs(phrase.rank)) or (phrase.rank == 0 and len(group) % 2 == 0):
+        return None  # no such place, or no one middle
+    centre_x = boxes[group, 0] + boxes[group, 2] / 2
+    centre_y = boxes[group, 1] + boxes[group, 3] / 2
+    key = {"left": centre_x, "right": -centre_x, "top": centre_y, "bottom": -centre_y}
+    place = np.empty(len(group))
+    place[np.argsort(key[phrase.side], kind="stable")] = np.arange(1, len(group) + 1)
+    wanted = {0: (len(group) + 1) // 2}.get(phrase.rank, phrase.rank)
+    off = np.abs(place - (wanted if wanted > 0 else len(group) + 1 + wanted))
+    fit = np.asarray(scores)[group] - place_cost * off
+    return group[int(fit.argmax())], group[int(off.argmin())]
+
+
+RANK_LEAD = 0.01  # how far the rank's pick is put above a reading it disagrees with
+
+
+def lead_with(scores: np.ndarray, pick: int, at_rank: int | None = None,
+              lead: float = RANK_LEAD) -> np.ndarray:
+    """A sentence's scores with the rank's pick first. Where the network's own best is
+    another candidate, or the pick is not the one standing at the rank (`at_rank`), the
+    pick leads that one by only `lead`, less than the asking margin: the readings
+    disagree, so the robot asks, and the reply's scores decide."""
+    out = np.array(scores, dtype=np.float32)
+    best = int(out.argmax())
+    if best != pick:
+        out[pick] = out[best] + lead
+    if at_rank is not None and at_rank != pick:
+        out[at_rank] = max(out[at_rank], out[pick] - lead)
+    return out
