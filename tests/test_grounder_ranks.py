@@ -37,6 +37,7 @@ SAYPICK = ROOT / ".venv" / "bin" / "saypick"
     ("the second book from the bottom right next to the package", 2, "bottom",
      "the book right next to the package"),
     ("grab the left-most cup", 1, "left", "grab the cup"),
+    ("the rightmost rightmost can", 1, "right", "the can"),  # said twice
     ("the bottom-most can", 1, "bottom", "the can"),
     ("the mug furthest to the right", 1, "right", "the mug"),
     ("grab the blue cup nearest the front", 1, "bottom", "grab the blue cup"),

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from orchestrator.types import BBox
 from plugins.grounder.listener.neighbours import one_edit_apart
 from plugins.grounder.listener.text import HESITATIONS, tokenize
 
@@ -61,6 +62,8 @@ PHRASE_ENDS = frozenset({"and", "in", "into", "to", "onto", "inside", "from", "a
 NOT_IN_HEAD = frozenset({"the", "a", "an", "this", "that", "it", "them", "and", "then"})
 # sounds and fillers that may stand between a side and what follows it when said
 FILLERS = HESITATIONS | {"like", "you", "know"}
+# what may stand between a side and the word that says what the side belongs to
+PAST_A_SIDE = FILLERS | FROM_SIDE_WORDS | (SIDES.keys() - {"far", "near"})
 # before "the one on the left" these make it a box's name, not an object's
 INTO = frozenset({"in", "into", "to", "onto", "inside"})
 
@@ -97,9 +100,7 @@ def _side_at(tokens: list[str], i: int, fuzzy: bool = False) -> tuple[str, int] 
     # what follows, past more sides ("the top right box"; but "from the bottom right next
     # to the mug") and fillers ("at the top, like, of the bin")
     after = i
-    while after < len(tokens) and (tokens[after] in FILLERS or tokens[after] in FROM_SIDE_WORDS
-                                   or tokens[after] in SIDES
-                                   and tokens[after] not in ("far", "near")):
+    while after < len(tokens) and tokens[after] in PAST_A_SIDE:
         after += 1
     if after < len(tokens) and tokens[after] in NOT_A_SIDE_AFTER:
         return None
@@ -159,7 +160,10 @@ def _extreme(tokens: list[str]) -> RankPhrase | None:
     can on the far left"."""
     for i, word in enumerate(tokens):
         if word in EXTREMES:
-            return RankPhrase(1, EXTREMES[word], " ".join(tokens[:i] + tokens[i + 1:]))
+            end = i + 1
+            while end < len(tokens) and tokens[end] == word:  # said twice
+                end += 1
+            return RankPhrase(1, EXTREMES[word], " ".join(tokens[:i] + tokens[end:]))
         if (word == "most" and i > 0 and tokens[i - 1] in SIDES
                 and tokens[i - 1] not in ("far", "near")):
             rest = tokens[:i - 1] + tokens[i + 1:]
@@ -226,14 +230,6 @@ def rank_phrase(sentence: str) -> RankPhrase | None:
     return None
 
 
-def _iou(a: np.ndarray, b: np.ndarray) -> float:
-    x = max(0.0, min(a[0] + a[2], b[0] + b[2]) - max(a[0], b[0]))
-    y = max(0.0, min(a[1] + a[3], b[1] + b[3]) - max(a[1], b[1]))
-    inter = x * y
-    union = a[2] * a[3] + b[2] * b[3] - inter
-    return inter / union if union > 0 else 0.0
-
-
 def pick_by_rank(phrase: RankPhrase, rest_scores: np.ndarray, scores: np.ndarray,
                  boxes: np.ndarray, window: float = RANK_WINDOW,
                  place_cost: float = PLACE_COST) -> tuple[int, int] | None:
@@ -245,11 +241,12 @@ def pick_by_rank(phrase: RankPhrase, rest_scores: np.ndarray, scores: np.ndarray
     window let in). Boxes are [x, y, w, h] pixels. None when the group is too small for
     the rank."""
     order = np.argsort(-rest_scores)
+    candidates = [BBox(*map(float, box)) for box in boxes]
     group: list[int] = []
     for i in order:
         if rest_scores[i] < rest_scores[order[0]] - window:
             break
-        if all(_iou(boxes[i], boxes[j]) < DUPLICATE_IOU for j in group):
+        if all(candidates[i].iou(candidates[j]) < DUPLICATE_IOU for j in group):
             group.append(int(i))
     if len(group) < max(2, abs(phrase.rank)) or (phrase.rank == 0 and len(group) % 2 == 0):
         return None  # no such place, or no one middle
