@@ -134,8 +134,9 @@ class LoadedListener:
         scores = self.model.scores(batch, ids[None], grams[None], seen.encoded,
                                    vectors[None] if vectors is not None else None)[0]
         scores, rests = scores[:len(sentences)].numpy(), scores[len(sentences):].numpy()
+        pixels = np.asarray(boxes, np.float32)
         for (i, phrase), rest in zip(ranked, rests, strict=True):
-            picked = pick_by_rank(phrase, rest, scores[i], np.asarray(boxes, np.float32))
+            picked = pick_by_rank(phrase, rest, scores[i], pixels)
             if picked is not None:
                 scores[i] = lead_with(scores[i], *picked)
         ids, grams = ids[:len(sentences)], grams[:len(sentences)]
