@@ -311,6 +311,8 @@ def test_a_missing_checkpoint_or_a_bad_option_is_a_clear_error(tmp_path: Path) -
         ListenerGrounder({"chekpoint": "x"})
     with pytest.raises(ValueError, match="'colour_names' must be true or false"):
         ListenerGrounder({"colour_names": "yes"})
+    with pytest.raises(ValueError, match="'read_ranks' must be true or false"):
+        ListenerGrounder({"read_ranks": 1})
     with pytest.raises(ValueError, match=r"'neighbour_similarity' must be a number in \[0, 1\]"):
         ListenerGrounder({"neighbour_similarity": 2})
     junk = tmp_path / "junk.pt"
