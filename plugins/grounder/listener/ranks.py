@@ -37,12 +37,14 @@ DUPLICATE_IOU = 0.5  # a box overlapping a better-scored one this much is the sa
 
 RANKS = {"first": 1, "second": 2, "third": 3, "fourth": 4, "fifth": 5, "last": -1}
 SIDES = {"left": "left", "right": "right", "top": "top", "bottom": "bottom",
-         "back": "top", "front": "bottom", "upper": "top", "lower": "bottom",
-         "far": "top", "near": "bottom"}
+         "back": "top", "front": "bottom", "upper": "top", "lower": "bottom"}
+# "the far one", "the near one": sides too, but "far left" and "near the mug" are not
+ONE_SIDES = {**SIDES, "far": "top", "near": "bottom"}
 # "leftmost", and "left most" / "left-most" as the tokenizer splits them
 EXTREMES = {"leftmost": "left", "rightmost": "right", "topmost": "top",
             "uppermost": "top", "bottommost": "bottom", "lowermost": "bottom",
             "frontmost": "bottom", "backmost": "top"}
+MIDDLE = frozenset({"middle", "centre", "center"})
 NEAREST = frozenset({"furthest", "farthest", "nearest", "closest"})
 FROM_SIDE_WORDS = frozenset({"side", "end", "edge", "hand", "wall"})
 COUNTING = frozenset({"counting", "starting", "going", "numbering"})
@@ -63,7 +65,7 @@ NOT_IN_HEAD = frozenset({"the", "a", "an", "this", "that", "it", "them", "and", 
 # sounds and fillers that may stand between a side and what follows it when said
 FILLERS = HESITATIONS | {"like", "you", "know"}
 # what may stand between a side and the word that says what the side belongs to
-PAST_A_SIDE = FILLERS | FROM_SIDE_WORDS | (SIDES.keys() - {"far", "near"})
+PAST_A_SIDE = FILLERS | FROM_SIDE_WORDS | SIDES.keys()
 # before "the one on the left" these make it a box's name, not an object's
 INTO = frozenset({"in", "into", "to", "onto", "inside"})
 
@@ -89,8 +91,7 @@ def _side_at(tokens: list[str], i: int, fuzzy: bool = False) -> tuple[str, int] 
         i += 1
     if i >= len(tokens):
         return None
-    named = [s for s in SIDES if s not in ("far", "near") and (
-        tokens[i] == s or (fuzzy and _is(tokens[i], s)))]
+    named = [s for s in SIDES if tokens[i] == s or (fuzzy and _is(tokens[i], s))]
     if not named:
         return None
     side = SIDES[named[0]]
@@ -143,18 +144,6 @@ def _ordinal_from(tokens: list[str]) -> RankPhrase | None:
     return None
 
 
-def _middle(tokens: list[str]) -> RankPhrase | None:
-    """"the middle one (of the three)": the group's middle member along the picture's
-    width (rank 0). Not "the one in the middle", which is mostly the middle of its box."""
-    for i in range(len(tokens) - 2):
-        if tokens[i] != "the" or (i > 0 and tokens[i - 1] in INTO):
-            continue
-        if tokens[i + 1] in ("middle", "centre", "center") and tokens[i + 2] == "one":
-            rest = tokens[:i] + _without_one(tokens, i + 3)
-            return RankPhrase(0, "left", " ".join(rest))
-    return None
-
-
 def _extreme(tokens: list[str]) -> RankPhrase | None:
     """"the leftmost cup", "the left-most cup", "the cup furthest to the right", "the
     can on the far left"."""
@@ -164,8 +153,7 @@ def _extreme(tokens: list[str]) -> RankPhrase | None:
             while end < len(tokens) and tokens[end] == word:  # said twice
                 end += 1
             return RankPhrase(1, EXTREMES[word], " ".join(tokens[:i] + tokens[end:]))
-        if (word == "most" and i > 0 and tokens[i - 1] in SIDES
-                and tokens[i - 1] not in ("far", "near")):
+        if word == "most" and i > 0 and tokens[i - 1] in SIDES:
             rest = tokens[:i - 1] + tokens[i + 1:]
             return RankPhrase(1, SIDES[tokens[i - 1]], " ".join(rest))
         # "furthest (to the) right", "most to the left", "nearest the front", "closest
@@ -197,14 +185,16 @@ def _without_one(tokens: list[str], end: int) -> list[str]:
 
 
 def _the_side_one(tokens: list[str]) -> RankPhrase | None:
-    """"the upper one (of the two)", "the one on the (far) left": the side's first,
-    unless the phrase is where the object goes ("put it in the one on the left")."""
+    """"the upper one (of the two)", "the one on the (far) left": the side's first;
+    "the middle one (of the three)": the middle member across the picture (rank 0). Not
+    where the phrase is where the object goes ("put it in the one on the left"), and not
+    "the one in the middle", which is mostly the middle of its box."""
     for i in range(len(tokens) - 2):
         if tokens[i] != "the" or (i > 0 and tokens[i - 1] in INTO):
             continue
-        if tokens[i + 1] in SIDES and tokens[i + 2] == "one":
-            rest = tokens[:i] + _without_one(tokens, i + 3)
-            return RankPhrase(1, SIDES[tokens[i + 1]], " ".join(rest))
+        if tokens[i + 2] == "one" and (tokens[i + 1] in ONE_SIDES or tokens[i + 1] in MIDDLE):
+            rank, side = (0, "left") if tokens[i + 1] in MIDDLE else (1, ONE_SIDES[tokens[i + 1]])
+            return RankPhrase(rank, side, " ".join(tokens[:i] + _without_one(tokens, i + 3)))
         if tokens[i + 1] == "one" and tokens[i + 2] in ("on", "at"):
             j = i + 3
             if j < len(tokens) and tokens[j] == "the":
@@ -223,7 +213,7 @@ def rank_phrase(sentence: str) -> RankPhrase | None:
     """The rank a sentence names among a group, or None when it names none. Box names
     ("the top left box") and relations ("left of the mug") are not ranks."""
     tokens = tokenize(sentence)
-    for reader in (_ordinal_from, _extreme, _the_side_one, _middle):
+    for reader in (_ordinal_from, _extreme, _the_side_one):
         found = reader(tokens)
         if found is not None and found.rest:
             return found
@@ -255,8 +245,9 @@ def pick_by_rank(phrase: RankPhrase, rest_scores: np.ndarray, scores: np.ndarray
     key = {"left": centre_x, "right": -centre_x, "top": centre_y, "bottom": -centre_y}
     place = np.empty(len(group))
     place[np.argsort(key[phrase.side], kind="stable")] = np.arange(1, len(group) + 1)
-    wanted = {0: (len(group) + 1) // 2}.get(phrase.rank, phrase.rank)
-    off = np.abs(place - (wanted if wanted > 0 else len(group) + 1 + wanted))
+    # 1-based from the side; the middle of an odd group; -1 the last, -2 the one before
+    wanted = (len(group) + 1) // 2 if phrase.rank == 0 else phrase.rank % (len(group) + 1)
+    off = np.abs(place - wanted)
     fit = np.asarray(scores)[group] - place_cost * off
     return group[int(fit.argmax())], group[int(off.argmin())]
 
