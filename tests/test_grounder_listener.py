@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -14,13 +15,14 @@ import torch
 from orchestrator.app import build_plugins
 from orchestrator.checkpoints import read_checkpoint, resume_path
 from orchestrator.config import load_config
-from orchestrator.types import BBox, CameraFrame, Detection
+from orchestrator.types import BBox, CameraFrame, Detection, Grounding
 from plugins.grounder.listener import ListenerGrounder
 from plugins.grounder.listener.colours import colour_alias
 from plugins.grounder.listener.distill import Teachers, ranking_loss
 from plugins.grounder.listener.inference import LoadedListener, first_reading
 from plugins.grounder.listener.model import CHECKPOINT_FORMAT, Listener, ListenerConfig
 from plugins.grounder.listener.neighbours import WordNeighbours, one_edit_apart
+from plugins.grounder.listener.ranks import REPLY_LEAD
 from plugins.grounder.listener.text import (
     Vocabulary,
     tokenize,
@@ -353,9 +355,10 @@ def test_the_shipped_model_scores_every_detection_and_clarifications_add_up(
     frame, detections, _ = _frame_and_boxes(generated_scenes)
     first = shipped.grounder_ground(sentences=["the red thing"], frame=frame,
                                     detections=detections)
-    reply = shipped.grounder_ground(sentences=["the one on the left"], frame=frame,
+    # a reply without a rank (a rank in a reply counts among the candidates: ranks.py)
+    reply = shipped.grounder_ground(sentences=["the one in the top left box"], frame=frame,
                                     detections=detections)
-    both = shipped.grounder_ground(sentences=["the red thing", "the one on the left"],
+    both = shipped.grounder_ground(sentences=["the red thing", "the one in the top left box"],
                                    frame=frame, detections=detections)
     assert len(first.object_scores) == len(detections)
     assert all(-1.0 <= s <= 1.0 for s in first.object_scores)
@@ -404,21 +407,39 @@ def test_grounding_the_same_frame_again_gives_what_a_fresh_frame_gives(
 def test_listeners_given_as_a_list_score_as_the_mean_of_each_alone(
         generated_scenes: Path, tmp_path: Path) -> None:
     frame, detections, _ = _frame_and_boxes(generated_scenes)
-    sentences = ["the small blue one", "the one at the back"]
     config = load_config(ROOT / "config" / "ensemble.yaml")
     paths = config.plugins["grounder"].options["checkpoint"]
     assert len(paths) == 3
-    each = [ListenerGrounder({"checkpoint": path}).grounder_ground(
-        sentences=sentences, frame=frame, detections=detections) for path in paths]
-    assert each[0].object_scores != each[1].object_scores  # several listeners, not one again
+    alone = [ListenerGrounder({"checkpoint": path}) for path in paths]
     # as the config selects them: one reading of the frame shared by all three
     ensemble = build_plugins(config, kinds=("grounder",)).grounder
-    together = ensemble.grounder_ground(sentences=sentences, frame=frame, detections=detections)
+
+    def ground(grounder: Any, sentences: list[str]) -> Grounding:
+        return grounder.grounder_ground(sentences=sentences, frame=frame,
+                                        detections=detections)
+
+    sentences = ["put the small blue one in the top left box", "it is the one near the red can"]
+    each = [ground(g, sentences) for g in alone]
+    assert each[0].object_scores != each[1].object_scores  # several listeners, not one again
+    together = ground(ensemble, sentences)
     assert np.allclose(together.object_scores,
                        np.mean([g.object_scores for g in each], axis=0), atol=1e-6)
+    # the destination: the mean of the members' for the candidate all three put first
+    each = [ground(g, sentences[:1]) for g in alone]
+    together = ground(ensemble, sentences[:1])
+    best = int(np.argmax(together.object_scores))
+    assert [int(np.argmax(g.object_scores)) for g in each] == [best] * 3
     for code in ("tl", "tr", "bl", "br"):
         assert together.destination_scores[code] == pytest.approx(
             np.mean([g.destination_scores[code] for g in each]), abs=1e-6)
+    # a rank is read once, on the mean: "the lower one" of the cans it would ask about
+    cans = np.array(ground(ensemble, ["the can"]).object_scores)
+    asked = [i for i in range(len(cans)) if cans[i] >= cans.max() - 0.05]
+    assert len(asked) >= 3
+    lowest = max(asked, key=lambda i: detections[i].box.y + detections[i].box.h / 2)
+    replied = np.array(ground(ensemble, ["the can", "the lower one"]).object_scores)
+    assert int(replied.argmax()) == lowest
+    assert replied[lowest] - np.delete(replied, lowest).max() >= REPLY_LEAD - 1e-6
     with pytest.raises(ValueError, match="not an empty list"):
         ListenerGrounder({"checkpoint": []})
     with pytest.raises(ValueError, match=f"no checkpoint at {tmp_path / 'gone.pt'}"):

@@ -13,10 +13,12 @@ import yaml
 from plugins.grounder.listener.ranks import (
     PLACE_COST,
     RANK_LEAD,
+    REPLY_LEAD,
     RankPhrase,
     lead_with,
     pick_by_rank,
     rank_phrase,
+    reply_scores,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -116,6 +118,39 @@ def test_the_pick_leads_any_reading_it_disagrees_with_by_less_than_the_asking_ma
     assert led[1] == pytest.approx(0.5)  # the rest as the network read them
 
 
+def test_a_reply_ranks_the_candidates_asked_about_not_all_that_one_fits() -> None:
+    # three cans in a row the instruction fitted (the robot asked about them), a mug
+    # left of them and a ball among them that it did not fit
+    boxes = _boxes((100, 50), (200, 52), (300, 48), (10, 50), (150, 200))
+    earlier = np.array([0.80, 0.79, 0.78, 0.30, 0.35], np.float32)
+    rest = np.full(5, 0.5, np.float32)  # "no, the one" fits everything alike
+    reply = np.full(5, 0.4, np.float32)
+    phrase = rank_phrase("no, the second one from the left")
+    assert phrase is not None and phrase.rest == "no the one"
+    # over everything "the one" fits, the second from the left is the first can
+    assert pick_by_rank(phrase, rest, reply, boxes) == (0, 0)
+    replied = reply_scores(phrase, earlier, rest, reply, boxes)
+    assert replied is not None
+    total = earlier + replied
+    assert int(total.argmax()) == 1  # the middle can
+    # the answer settles the question: no other candidate within the asking margin
+    assert total[1] - np.delete(total, 1).max() == pytest.approx(REPLY_LEAD)
+    assert REPLY_LEAD > 0.05
+    # a reply that names a thing of its own counts among all such things
+    can = rank_phrase("the second can from the left")
+    assert can is not None and reply_scores(can, earlier, rest, reply, boxes) is None
+    # "one" with more named: the group is what both fit ("in the left box": the first two)
+    named = rank_phrase("the one on the right in the left box")
+    assert named is not None and named.rest == "the one in the left box"
+    in_left = np.array([0.5, 0.5, 0.3, 0.5, 0.5], np.float32)
+    total = earlier + reply_scores(named, earlier, in_left, reply, boxes)
+    assert int(total.argmax()) == 1
+    # asked about one only, or fewer than the rank: the reply as the network reads it,
+    # not ranked over the whole picture
+    lone = np.array([0.8, 0.2, 0.2, 0.2, 0.2], np.float32)
+    assert np.array_equal(reply_scores(phrase, lone, rest, reply, boxes), reply)
+
+
 SCENE = {
     "format": 1, "name": "ranks", "seed": 3,
     "objects": [
@@ -138,6 +173,10 @@ SCENE = {
                  "put it in the lower left box", "target": "cup_high", "destination": "bl"},
         {"text": "grab the blue cup nearest the front and put it in the top left box",
          "target": "cup_low", "destination": "tl"},
+        # ambiguous on purpose: the reply's "one" is one of the red cans asked about,
+        # not the rightmost thing in the picture (a blue cup)
+        {"text": "put the red can in the top left box", "target": "can_2",
+         "destination": "tl", "answers": ["the one on the right"]},
     ],
 }
 
@@ -151,4 +190,6 @@ def test_the_shipped_listener_picks_by_rank_in_a_rendered_scene(tmp_path: Path) 
                            "--quiet"], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     records = json.loads(out.read_text())["records"]
-    assert [r["correct"] for r in records] == [True] * len(SCENE["instructions"])
+    assert [r["correct"] for r in records[:4]] == [True] * 4
+    asked = records[4]
+    assert asked["judged_ambiguous"] and asked["correct_after_clarification"]

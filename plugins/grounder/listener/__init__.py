@@ -28,7 +28,8 @@ above 0.5), the product over all sentences. Options:
   "the upper one of the two") as a rank along that side of the picture among the
   candidates the rest of the sentence fits, rather than leaving the counting to the
   network, which reads ranks worst of all (`ranks.py`); where the two readings disagree
-  the robot asks. Default true.
+  the robot asks. In a reply ("no, the second one from the top") the rank counts among
+  the candidates asked about. Default true.
 * `drop_hesitations` — leave hesitation sounds ("uh", "um", "er", "hmm") and "you know"
   out of every sentence, and keep a small word said twice in a row ("the the") once, as
   spoken instructions carry them and the typed ones the listener learnt from do not

@@ -21,7 +21,13 @@ from plugins.grounder.listener.model import (
     collate,
 )
 from plugins.grounder.listener.neighbours import WordNeighbours
-from plugins.grounder.listener.ranks import lead_with, pick_by_rank, rank_phrase
+from plugins.grounder.listener.ranks import (
+    RankPhrase,
+    lead_with,
+    pick_by_rank,
+    rank_phrase,
+    reply_scores,
+)
 from plugins.grounder.listener.sentence import SentenceEncoder, shared_encoder
 from plugins.grounder.listener.text import Vocabulary
 
@@ -51,12 +57,25 @@ class _Seen:
     encoded: tuple[torch.Tensor, torch.Tensor]
 
 
+@dataclass
+class SentenceReading:
+    """One listener's reading of the sentences about one frame, before ranks are read."""
+
+    scores: np.ndarray  # (sentences, boxes): each sentence's cosine score per candidate
+    rests: np.ndarray  # (ranked sentences, boxes): each ranked one without its rank words
+    ids: torch.Tensor  # the sentences' words and trigrams, for the destination head
+    grams: torch.Tensor
+    vectors: torch.Tensor | None  # the sentence encoder's, where the listener has one
+    quadrant: torch.Tensor  # each candidate's box quadrant
+
+
 class FrameReading:
     """What every listener reads alike of one frame and its boxes: the height map and the
     candidates' features, with crops made once per crop side asked for."""
 
     def __init__(self, rgb: np.ndarray, depth: np.ndarray, boxes: list[list[float]]) -> None:
         self.rgb, self.depth = rgb, depth
+        self.box_list = [list(b) for b in boxes]
         self.boxes = np.asarray(boxes, np.float32)
         self._heights: np.ndarray | None = None
         self._by_crop: dict[int, SceneFeatures] = {}
@@ -113,58 +132,47 @@ class LoadedListener:
         vocab = Vocabulary(data["vocab"], aliases=first_reading(readers) if readers else None)
         return cls(model, vocab, meta, encoder, read_ranks)
 
-    @torch.no_grad()
     def ground(self, sentences: list[str], rgb: np.ndarray, depth: np.ndarray,
-               boxes: list[list[float]], read: FrameReading | None = None
-               ) -> tuple[list[float], list[float]]:
-        """Summed cosine scores per box, and destination probabilities (tl tr bl br).
-        `read`: the frame's features as another listener read them, to share."""
-        if not sentences:
-            raise ValueError("listener: no sentence to ground")
-        if not boxes:
-            return [], [0.25] * 4
-        seen = self._read(rgb, depth, boxes, read)
-        features, batch = seen.features, seen.batch
-        phrases = [rank_phrase(s) for s in sentences] if self.read_ranks else []
-        ranked = [(i, p) for i, p in enumerate(phrases) if p is not None]
-        # each ranked sentence is scored again without its rank words: that is its group
-        texts = sentences + [p.rest for _, p in ranked]
-        ids, grams = self.vocab.encode(texts)
-        vectors = self.sentences.encode(texts) if self.sentences is not None else None
-        scores = self.model.scores(batch, ids[None], grams[None], seen.encoded,
-                                   vectors[None] if vectors is not None else None)[0]
-        scores, rests = scores[:len(sentences)].numpy(), scores[len(sentences):].numpy()
-        pixels = np.asarray(boxes, np.float32)
-        for (i, phrase), rest in zip(ranked, rests, strict=True):
-            picked = pick_by_rank(phrase, rest, scores[i], pixels)
-            if picked is not None:
-                scores[i] = lead_with(scores[i], *picked)
-        ids, grams = ids[:len(sentences)], grams[:len(sentences)]
-        if vectors is not None:
-            vectors = vectors[:len(sentences)]
-        total = torch.from_numpy(scores.sum(0))
-        best = int(total.argmax())
-        where = features.quadrant[best].repeat(len(sentences))
-        probs = torch.softmax(self.model.destination_logits(ids, grams, where, vectors), -1)
-        # The instruction names the destination; a reply ("the one in the left box") is
-        # about the target, so it counts only when the instruction left the box open.
-        destination = probs[0]
-        if len(sentences) > 1 and float(destination.max()) < SURE_DESTINATION:
-            destination = torch.softmax(torch.log(probs.clamp(min=1e-6)).sum(0), -1)
-        return [float(s) for s in total], [float(p) for p in destination]
+               boxes: list[list[float]]) -> tuple[list[float], list[float]]:
+        """Summed cosine scores per box, and destination probabilities (tl tr bl br)."""
+        return ground_together([self], sentences, rgb, depth, boxes)
 
-    def _read(self, rgb: np.ndarray, depth: np.ndarray, boxes: list[list[float]],
-              read: FrameReading | None = None) -> _Seen:
+    @torch.no_grad()
+    def read_sentences(self, sentences: list[str], phrases: list[RankPhrase | None],
+                       read: FrameReading) -> SentenceReading:
+        """The network's scores of every sentence, and of every ranked one again without
+        its rank words (`phrases`, one per sentence), for the frame and boxes of `read`."""
+        seen = self._read(read)
+        rests = [p.rest for p in phrases if p is not None]
+        ids, grams = self.vocab.encode(sentences + rests)
+        vectors = self.sentences.encode(sentences + rests) if self.sentences is not None else None
+        scores = self.model.scores(seen.batch, ids[None], grams[None], seen.encoded,
+                                   vectors[None] if vectors is not None else None)[0].numpy()
+        n = len(sentences)
+        return SentenceReading(scores[:n], scores[n:], ids[:n], grams[:n],
+                               vectors[:n] if vectors is not None else None,
+                               seen.features.quadrant)
+
+    @torch.no_grad()
+    def destinations(self, reading: SentenceReading, best: int) -> np.ndarray:
+        """Each sentence's destination probabilities (sentences, 4), the target being
+        candidate `best`."""
+        where = reading.quadrant[best].repeat(len(reading.ids))
+        logits = self.model.destination_logits(reading.ids, reading.grams, where,
+                                               reading.vectors)
+        return torch.softmax(logits, -1).numpy()
+
+    def _read(self, read: FrameReading) -> _Seen:
         """The candidates' features and vectors, reused when the same frame arrays (the
         very objects, not equal copies: a frame is never changed once taken) come back
         with the same boxes."""
         seen = self._seen
-        if (seen is not None and seen.rgb is rgb and seen.depth is depth
-                and seen.boxes == boxes):
+        if (seen is not None and seen.rgb is read.rgb and seen.depth is read.depth
+                and seen.boxes == read.box_list):
             return seen
-        features = (read or FrameReading(rgb, depth, boxes)).features(self.model.config.crop)
+        features = read.features(self.model.config.crop)
         batch = collate([features])
-        seen = _Seen(rgb, depth, [list(b) for b in boxes], features, batch,
+        seen = _Seen(read.rgb, read.depth, read.box_list, features, batch,
                      self.model.objects(batch))
         self._seen = seen
         return seen
@@ -172,20 +180,62 @@ class LoadedListener:
 
 @dataclass
 class ListenerEnsemble:
-    """Several listeners read as one: the mean of their target scores (each the sum over
-    the sentences, so still a cosine scale) and of their destination probabilities.
-    Listeners trained apart make different mistakes, and the mean makes fewer."""
+    """Several listeners read as one: the mean of their scores for each sentence (a
+    cosine scale still) and of their destination probabilities. Listeners trained apart
+    make different mistakes, and the mean makes fewer."""
 
     members: list[LoadedListener]
 
     def ground(self, sentences: list[str], rgb: np.ndarray, depth: np.ndarray,
                boxes: list[list[float]]) -> tuple[list[float], list[float]]:
-        """As LoadedListener.ground, averaged over the members."""
-        read = FrameReading(rgb, depth, boxes) if boxes else None
-        readings = [member.ground(sentences, rgb, depth, boxes, read)
-                    for member in self.members]
-        if len(readings) == 1:
-            return readings[0]
-        objects = np.mean([r[0] for r in readings], axis=0) if boxes else np.zeros(0)
-        destinations = np.mean([r[1] for r in readings], axis=0)
-        return [float(v) for v in objects], [float(v) for v in destinations]
+        """As LoadedListener.ground, with the members' mean scores."""
+        return ground_together(self.members, sentences, rgb, depth, boxes)
+
+
+def ground_together(members: list[LoadedListener], sentences: list[str], rgb: np.ndarray,
+                    depth: np.ndarray, boxes: list[list[float]]
+                    ) -> tuple[list[float], list[float]]:
+    """Summed cosine scores per box and destination probabilities (tl tr bl br), the
+    members' mean. Ranks are read once, on the mean scores (ranks.py); the members read
+    the frame's features once between them (FrameReading)."""
+    if not sentences:
+        raise ValueError("listener: no sentence to ground")
+    if not boxes:
+        return [], [0.25] * 4
+    read = FrameReading(rgb, depth, boxes)
+    phrases = ([rank_phrase(s) for s in sentences] if members[0].read_ranks
+               else [None] * len(sentences))
+    readings = [member.read_sentences(sentences, phrases, read) for member in members]
+    scores = np.mean([r.scores for r in readings], axis=0).astype(np.float32)
+    rests = np.mean([r.rests for r in readings], axis=0).astype(np.float32)
+    scores = ranks_read(phrases, scores, rests, read.boxes)
+    total = scores.sum(0)
+    best = int(total.argmax())
+    probs = np.mean([m.destinations(r, best) for m, r in zip(members, readings, strict=True)],
+                    axis=0)
+    # The instruction names the destination; a reply ("the one in the left box") is
+    # about the target, so it counts only when the instruction left the box open.
+    destination = torch.from_numpy(probs[0])
+    if len(sentences) > 1 and float(destination.max()) < SURE_DESTINATION:
+        logs = torch.log(torch.from_numpy(probs).clamp(min=1e-6)).sum(0)
+        destination = torch.softmax(logs, -1)
+    return [float(v) for v in total], [float(v) for v in destination]
+
+
+def ranks_read(phrases: list[RankPhrase | None], scores: np.ndarray, rests: np.ndarray,
+               boxes: np.ndarray) -> np.ndarray:
+    """Each sentence's scores (sentences, boxes) with its rank read (ranks.py): `rests`
+    holds the scores of each ranked sentence without its rank words, in order."""
+    scores = scores.copy()
+    ranked = [(i, p) for i, p in enumerate(phrases) if p is not None]
+    for (i, phrase), rest in zip(ranked, rests, strict=True):
+        # in order: a reply's rank may count among what the sentences before it fit
+        replied = (reply_scores(phrase, scores[:i].sum(0), rest, scores[i], boxes)
+                   if i > 0 else None)
+        if replied is not None:
+            scores[i] = replied
+            continue
+        picked = pick_by_rank(phrase, rest, scores[i], boxes)
+        if picked is not None:
+            scores[i] = lead_with(scores[i], *picked)
+    return scores

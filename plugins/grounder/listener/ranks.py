@@ -17,6 +17,10 @@ one fused vector, and ordinals are its weakest kind of instruction (docs/grounde
 4. `lead_with` puts the pick first; only just where the network's own best, or the one
    standing at the rank, is another candidate, so the robot asks about the two.
 
+A reply to "which one?" that says "one" ("no, the second one from the top", "the lower
+one") ranks the candidates the robot asked about, not everything in the picture that
+"the one" fits: `reply_scores` takes its group from the earlier sentences' scores.
+
 Sides are the camera picture's: left and right across it, top (the back of the boxes,
 away from the robot) and bottom (the front) up and down it.
 """
@@ -34,6 +38,17 @@ from plugins.grounder.listener.text import HESITATIONS, tokenize
 RANK_WINDOW = 0.1  # the group: within this of the best score (the training margin)
 PLACE_COST = 0.05  # per place from the rank: one place off weighs as the asking margin
 DUPLICATE_IOU = 0.5  # a box overlapping a better-scored one this much is the same object
+# a reply's group: within this of the earlier sentences' best, the default asking margin,
+# so the candidates the robot showed when it asked
+REPLY_WINDOW = 0.05
+# how far a reply's pick leads the others when its rank is clear: the training margin,
+# twice the default asking margin, so the answer settles the question
+REPLY_LEAD = 0.1
+# the words of a reply that point back at the candidates without naming anything more:
+# "no, I mean the one", "it's the one" ("it's" is read as "it s")
+POINTING_BACK = frozenset({"no", "i", "mean", "meant", "it", "s", "is", "its", "that",
+                           "this", "the", "one", "ones", "oh", "sorry", "yes", "ok",
+                           "okay", "actually", "please", "well", "you", "know", "like"})
 
 RANKS = {"first": 1, "second": 2, "third": 3, "fourth": 4, "fifth": 5, "last": -1}
 SIDES = {"left": "left", "right": "right", "top": "top", "bottom": "bottom",
@@ -268,3 +283,33 @@ def lead_with(scores: np.ndarray, pick: int, at_rank: int | None = None,
     if at_rank is not None and at_rank != pick:
         out[at_rank] = max(out[at_rank], out[pick] - lead)
     return out
+
+
+def reply_scores(phrase: RankPhrase, earlier: np.ndarray, rest_scores: np.ndarray,
+                 scores: np.ndarray, boxes: np.ndarray) -> np.ndarray | None:
+    """A reply's scores when its rank stands for one of the candidates asked about: the
+    rest of the reply says "one" ("no, the second one from the top": "no, the one"), so
+    the group is the candidates within REPLY_WINDOW of the earlier sentences' best (their
+    summed scores, `earlier`): those the robot showed. Where the rest names more ("the
+    lower one in the left box") the group is what the earlier sentences and the rest fit
+    together. The one standing at the rank is the answer (inside a window no wider than
+    a place's cost, no member's fit outweighs its place), and the reply's scores are
+    changed so that it leads the sum of all the sentences by REPLY_LEAD. A group too
+    small for the rank leaves the reply as the network reads it. None when the reply
+    names a thing of its own ("the second can from the left", ranked among every can by
+    pick_by_rank)."""
+    words = tokenize(phrase.rest)
+    if not {"one", "ones"} & set(words):
+        return None
+    earlier = np.asarray(earlier, np.float32)
+    scores = np.asarray(scores, np.float32)
+    names_more = any(w not in POINTING_BACK for w in words)
+    context = earlier + np.asarray(rest_scores, np.float32) if names_more else earlier
+    picked = pick_by_rank(phrase, context, context, boxes, window=REPLY_WINDOW)
+    if picked is None:
+        return scores
+    at_rank = picked[1]
+    total = earlier + scores
+    others = np.delete(total, at_rank)
+    total[at_rank] = max(total[at_rank], float(others.max()) + REPLY_LEAD)
+    return total - earlier
