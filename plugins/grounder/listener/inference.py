@@ -51,7 +51,7 @@ class _Seen:
 
     rgb: np.ndarray
     depth: np.ndarray
-    boxes: list[list[float]]
+    boxes: np.ndarray  # (N, 4) pixels, as FrameReading.boxes
     features: SceneFeatures
     batch: SceneBatch
     encoded: tuple[torch.Tensor, torch.Tensor]
@@ -75,7 +75,6 @@ class FrameReading:
 
     def __init__(self, rgb: np.ndarray, depth: np.ndarray, boxes: list[list[float]]) -> None:
         self.rgb, self.depth = rgb, depth
-        self.box_list = [list(b) for b in boxes]
         self.boxes = np.asarray(boxes, np.float32)
         self._heights: np.ndarray | None = None
         self._by_crop: dict[int, SceneFeatures] = {}
@@ -168,11 +167,11 @@ class LoadedListener:
         with the same boxes."""
         seen = self._seen
         if (seen is not None and seen.rgb is read.rgb and seen.depth is read.depth
-                and seen.boxes == read.box_list):
+                and np.array_equal(seen.boxes, read.boxes)):
             return seen
         features = read.features(self.model.config.crop)
         batch = collate([features])
-        seen = _Seen(read.rgb, read.depth, read.box_list, features, batch,
+        seen = _Seen(read.rgb, read.depth, read.boxes, features, batch,
                      self.model.objects(batch))
         self._seen = seen
         return seen
