@@ -136,6 +136,13 @@ def test_a_reply_ranks_the_candidates_asked_about_not_all_that_one_fits() -> Non
     # the answer settles the question: no other candidate within the asking margin
     assert total[1] - np.delete(total, 1).max() == pytest.approx(REPLY_LEAD)
     assert REPLY_LEAD > 0.05
+    # a hesitation names nothing more, even where hesitations are kept in the text
+    hesitant = rank_phrase("um, no, the second one from the left")
+    assert hesitant is not None and "um" in hesitant.rest
+    # (were "um" read as naming more, the group would be what it fits: the mug and ball)
+    um_fits = np.array([0.1, 0.1, 0.1, 0.9, 0.9], np.float32)
+    total = earlier + reply_scores(hesitant, earlier, um_fits, reply, boxes)
+    assert int(total.argmax()) == 1
     # a reply that names a thing of its own counts among all such things
     can = rank_phrase("the second can from the left")
     assert can is not None and reply_scores(can, earlier, rest, reply, boxes) is None

@@ -45,10 +45,11 @@ REPLY_WINDOW = 0.05
 # twice the default asking margin, so the answer settles the question
 REPLY_LEAD = 0.1
 # the words of a reply that point back at the candidates without naming anything more:
-# "no, I mean the one", "it's the one" ("it's" is read as "it s")
-POINTING_BACK = frozenset({"no", "i", "mean", "meant", "it", "s", "is", "its", "that",
-                           "this", "the", "one", "ones", "oh", "sorry", "yes", "ok",
-                           "okay", "actually", "please", "well", "you", "know", "like"})
+# "no, I mean the one", "it's the one" ("it's" is read as "it s"), "um, the one" (kept
+# where hesitations are not dropped)
+POINTING_BACK = HESITATIONS | frozenset({
+    "no", "i", "mean", "meant", "it", "s", "is", "its", "that", "this", "the", "one", "ones",
+    "oh", "sorry", "yes", "ok", "okay", "actually", "please", "well", "you", "know", "like"})
 
 RANKS = {"first": 1, "second": 2, "third": 3, "fourth": 4, "fifth": 5, "last": -1}
 SIDES = {"left": "left", "right": "right", "top": "top", "bottom": "bottom",
