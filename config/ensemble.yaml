@@ -11,7 +11,7 @@ plugins:
   grounder:
     name: listener
     options:
-      checkpoint: [models/grounder.pt, models/grounder-b.pt, models/grounder-c.pt]
+      checkpoint: [models/grounder-d.pt, models/grounder-b.pt, models/grounder-c.pt]
   planner: ompl
   robot: pybullet
   feedback: console

@@ -18,8 +18,11 @@ def test_the_default_configuration_uses_the_shipped_models() -> None:
     config = load_config()
     assert config.plugins["detector"].name == "ssd-objectness"
     assert config.plugins["grounder"].name == "listener"
-    for name in ("detector.pt", "grounder.pt", "grounder-b.pt", "grounder-c.pt"):
-        model = ROOT / "models" / name
+    # and every listener the ensemble reads ships beside them
+    ensemble = load_config(ROOT / "config" / "ensemble.yaml").plugins["grounder"]
+    members = [ROOT / path for path in ensemble.options["checkpoint"]]
+    assert len(members) == 3
+    for model in [ROOT / "models" / "detector.pt", ROOT / "models" / "grounder.pt", *members]:
         assert model.is_file() and model.stat().st_size < 20 * 1024 * 1024
 
 

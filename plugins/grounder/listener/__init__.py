@@ -11,9 +11,10 @@ above 0.5), the product over all sentences. Options:
 * `checkpoint` — the trained weights: a path, or a list of paths whose listeners are
   read as one (the mean of their scores); relative paths are looked up from the working
   directory, then from the project root. Default `models/grounder.pt`;
-  `config/ensemble.yaml` reads the three shipped listeners as one: a few points better
-  on every split, for three times the grounding time, which takes the decision past its
-  100 ms budget on a 2-core CPU (docs/grounder.md), hence not the default.
+  `config/ensemble.yaml` reads three more shipped listeners as one: one to three points
+  better on the generated splits, for three times the grounding time, which takes the
+  decision past its 100 ms budget on a 2-core CPU (docs/grounder.md), hence not the
+  default.
 * `colour_names` — read a colour name the listener never learnt ("crimson", "navy",
   "teal") as the palette colour it means (`colours.py`); default true. False reads every
   word exactly as training did, unknown ones as UNK plus their letter trigrams.
