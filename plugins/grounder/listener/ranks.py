@@ -44,12 +44,6 @@ REPLY_WINDOW = 0.05
 # how far a reply's pick leads the others when its rank is clear: the training margin,
 # twice the default asking margin, so the answer settles the question
 REPLY_LEAD = 0.1
-# the words of a reply that point back at the candidates without naming anything more:
-# "no, I mean the one", "it's the one" ("it's" is read as "it s"), "um, the one" (kept
-# where hesitations are not dropped)
-POINTING_BACK = HESITATIONS | frozenset({
-    "no", "i", "mean", "meant", "it", "s", "is", "its", "that", "this", "the", "one", "ones",
-    "oh", "sorry", "yes", "ok", "okay", "actually", "please", "well", "you", "know", "like"})
 
 RANKS = {"first": 1, "second": 2, "third": 3, "fourth": 4, "fifth": 5, "last": -1}
 SIDES = {"left": "left", "right": "right", "top": "top", "bottom": "bottom",
@@ -80,6 +74,12 @@ PHRASE_ENDS = frozenset({"and", "in", "into", "to", "onto", "inside", "from", "a
 NOT_IN_HEAD = frozenset({"the", "a", "an", "this", "that", "it", "them", "and", "then"})
 # sounds and fillers that may stand between a side and what follows it when said
 FILLERS = HESITATIONS | {"like", "you", "know"}
+# the words of a reply that point back at the candidates without naming anything more:
+# "no, I mean the one", "it's the one" ("it's" is read as "it s"), and the fillers ("um,
+# the one", where hesitations are not dropped)
+POINTING_BACK = FILLERS | frozenset({
+    "no", "i", "mean", "meant", "it", "s", "is", "its", "that", "this", "the", "one", "ones",
+    "oh", "sorry", "yes", "ok", "okay", "actually", "please", "well"})
 # what may stand between a side and the word that says what the side belongs to
 PAST_A_SIDE = FILLERS | FROM_SIDE_WORDS | SIDES.keys()
 # before "the one on the left" these make it a box's name, not an object's
