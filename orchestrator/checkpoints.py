@@ -93,3 +93,128 @@ def load_resume_state(out: Path, epoch: int) -> dict[str, Any] | None:
         return None
     saved = torch.load(path, map_location="cpu", weights_only=False)
     return saved["optimizer"] if saved.get("epoch") == epoch else None
+
+
+# The parts of a checkpoint that hold weights; the rest (history, options) is the first's.
+WEIGHT_PARTS = ("model", "attributes")
+
+
+def average_checkpoints(paths: list[str | Path], weights: list[float] | None = None
+                        ) -> dict[str, Any]:
+    """One checkpoint whose every weight is the weighted mean of the given ones' (a
+    "model soup"). It only makes sense for networks trained from one another (`--init`),
+    which stay in one basin of the loss; networks trained apart average to noise.
+
+    A listener's word embeddings are matched by word, not by row: the vocabulary is the
+    union of the members', and each word's vector the mean over the members that learnt
+    it. Weights default to equal and are normalised to sum to 1."""
+    if len(paths) < 2:
+        raise TrainingError("averaging needs two checkpoints or more")
+    weights = [1.0] * len(paths) if weights is None else [float(w) for w in weights]
+    if len(weights) != len(paths):
+        raise TrainingError(f"{len(weights)} weights for {len(paths)} checkpoints: give one "
+                            "weight per checkpoint")
+    if any(not w > 0 for w in weights):
+        raise TrainingError(f"weights {weights}: every weight must be above 0")
+    total = sum(weights)
+    weights = [w / total for w in weights]
+    members = [_averaging_member(path) for path in paths]
+    first = members[0]
+    for path, data in zip(paths[1:], members[1:], strict=True):
+        _check_same_network(paths[0], first, path, data)
+    vocab = _union_vocabulary(members)
+    out = {key: value for key, value in first.items() if key != "optimizer"}
+    for part in WEIGHT_PARTS:
+        if part in first:
+            out[part] = _average_part(part, members, weights, vocab)
+    if vocab is not None:
+        out["vocab"] = vocab
+        out["config"] = {**first["config"], "vocab_size": len(vocab)}
+    out["averaged_from"] = [{"checkpoint": str(path), "weight": weight,
+                             "epoch": data.get("epoch")}
+                            for path, weight, data in zip(paths, weights, members, strict=True)]
+    return out
+
+
+def _averaging_member(path: str | Path) -> dict[str, Any]:
+    try:
+        data = torch.load(Path(path), map_location="cpu", weights_only=False)
+    except (OSError, RuntimeError, EOFError) as exc:
+        raise TrainingError(f"{path}: not a readable checkpoint ({exc})") from exc
+    if not isinstance(data, dict) or not isinstance(data.get("model"), dict):
+        raise TrainingError(f"{path}: not a checkpoint of a trained model")
+    return data
+
+
+def _check_same_network(first_path: str | Path, first: dict[str, Any], path: str | Path,
+                        data: dict[str, Any]) -> None:
+    """The same kind, format and configuration (but for the vocabulary's size), so that
+    every weight has a counterpart of the same shape."""
+    for key in ("kind", "format"):
+        if data.get(key) != first.get(key):
+            raise TrainingError(f"{path}: {key} {data.get(key)!r}, but {first_path} has "
+                                f"{first.get(key)!r}: only checkpoints of one model average")
+    mine, theirs = dict(first.get("config") or {}), dict(data.get("config") or {})
+    mine.pop("vocab_size", None)
+    theirs.pop("vocab_size", None)
+    differ = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
+    if differ:
+        raise TrainingError(f"{path}: its network differs from {first_path}'s in "
+                            f"{', '.join(differ)}: only one network's weights average")
+    for part in WEIGHT_PARTS:
+        if (part in first) != (part in data):
+            raise TrainingError(f"{path}: has {'no ' if part in first else ''}{part} weights, "
+                                f"unlike {first_path}")
+        if part in first and set(first[part]) != set(data[part]):
+            raise TrainingError(f"{path}: its {part} weights are named differently from "
+                                f"{first_path}'s")
+
+
+def _union_vocabulary(members: list[dict[str, Any]]) -> list[str] | None:
+    if "vocab" not in members[0]:
+        return None
+    vocab, seen = [], set()
+    for data in members:
+        for word in data["vocab"]:
+            if word not in seen:
+                seen.add(word)
+                vocab.append(word)
+    return vocab
+
+
+def _is_word_table(name: str) -> bool:
+    return name.endswith("words.weight")
+
+
+def _average_part(part: str, members: list[dict[str, Any]], weights: list[float],
+                  vocab: list[str] | None) -> dict[str, torch.Tensor]:
+    first = members[0][part]
+    out: dict[str, torch.Tensor] = {}
+    for name, value in first.items():
+        tensors = [data[part][name] for data in members]
+        if vocab is not None and _is_word_table(name):
+            out[name] = _average_word_table(tensors, [data["vocab"] for data in members],
+                                            weights, vocab)
+            continue
+        if any(t.shape != value.shape for t in tensors):
+            raise TrainingError(f"{part}.{name}: shapes {[tuple(t.shape) for t in tensors]} "
+                                "differ: only one network's weights average")
+        if value.is_floating_point():
+            out[name] = sum(w * t.float() for w, t in zip(weights, tensors, strict=True)
+                            ).to(value.dtype)
+        else:  # counters such as a batch norm's batches seen
+            out[name] = value.clone()
+    return out
+
+
+def _average_word_table(tables: list[torch.Tensor], vocabs: list[list[str]],
+                        weights: list[float], vocab: list[str]) -> torch.Tensor:
+    """Each word's row: the weighted mean of the rows of the members that learnt it."""
+    total = torch.zeros(len(vocab), tables[0].shape[1])
+    mass = torch.zeros(len(vocab), 1)
+    position = {word: i for i, word in enumerate(vocab)}
+    for table, words, weight in zip(tables, vocabs, weights, strict=True):
+        rows = torch.tensor([position[w] for w in words])
+        total[rows] += weight * table.float()
+        mass[rows] += weight
+    return (total / mass).to(tables[0].dtype)

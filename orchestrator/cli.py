@@ -201,6 +201,16 @@ def build_parser() -> argparse.ArgumentParser:
     gr.add_argument("--distill-weight", type=float, default=1.0, metavar="W",
                     help="weight of the teachers' rankings beside the hinges (default 1)")
     gr.set_defaults(func=cmd_train_grounder)
+    avg = train_sub.add_parser(
+        "average", help="one checkpoint from the weighted mean of several trained from one "
+        "another (docs/grounder.md, \"Weights averaged\")")
+    avg.add_argument("checkpoints", nargs="+", metavar="CHECKPOINT",
+                     help="two or more checkpoints of one network, e.g. a model and a "
+                     "run started from it with --init")
+    avg.add_argument("--weights", type=float, nargs="+", metavar="W",
+                     help="one weight per checkpoint (default: equal); normalised to sum to 1")
+    avg.add_argument("--out", required=True, help="checkpoint to write")
+    avg.set_defaults(func=cmd_train_average)
     return parser
 
 
@@ -529,6 +539,16 @@ def cmd_train_grounder(args: argparse.Namespace) -> int:
         sentence_encoder=args.sentence_encoder, word_dropout=args.word_dropout, crop=args.crop,
         teachers=args.teacher, distill_weight=args.distill_weight, progress=not args.quiet))
     print(f"saypick: {args.out}: {result['epoch']} epochs trained")
+    return EXIT_OK
+
+
+def cmd_train_average(args: argparse.Namespace) -> int:
+    from orchestrator.checkpoints import average_checkpoints, save_checkpoint
+
+    state = average_checkpoints(args.checkpoints, args.weights)
+    save_checkpoint(Path(args.out), state)
+    parts = ", ".join(f"{m['checkpoint']} x {m['weight']:.2f}" for m in state["averaged_from"])
+    print(f"saypick: {args.out}: the {state.get('kind', 'model')} weights of {parts}")
     return EXIT_OK
 
 
