@@ -18,7 +18,7 @@ from plugins.detector.ssd.detect import LoadedDetector
 from plugins.grounder.listener import ListenerGrounder
 
 ROOT = Path(__file__).resolve().parents[1]
-LISTENER = ROOT / "models" / "grounder.pt"
+LISTENER = ROOT / "models" / "grounder-a.pt"
 FINE_TUNED = ROOT / "models" / "grounder-d.pt"  # LISTENER given eight epochs on new scenes
 DETECTOR = ROOT / "models" / "detector.pt"
 

@@ -7,6 +7,9 @@ import json
 import subprocess
 from pathlib import Path
 
+import torch
+
+from orchestrator.checkpoints import average_checkpoints
 from orchestrator.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -22,8 +25,24 @@ def test_the_default_configuration_uses_the_shipped_models() -> None:
     ensemble = load_config(ROOT / "config" / "ensemble.yaml").plugins["grounder"]
     members = [ROOT / path for path in ensemble.options["checkpoint"]]
     assert len(members) == 3
-    for model in [ROOT / "models" / "detector.pt", ROOT / "models" / "grounder.pt", *members]:
+    shipped = [ROOT / "models" / name for name in ("detector.pt", "grounder.pt", "grounder-a.pt")]
+    for model in [*shipped, *members]:
         assert model.is_file() and model.stat().st_size < 20 * 1024 * 1024
+
+
+def test_the_default_listener_is_the_average_its_docs_name() -> None:
+    """models/grounder.pt is `saypick train average models/grounder-a.pt
+    models/grounder-d.pt --weights 0.7 0.3` (docs/grounder.md): both ship, so anyone can
+    make it again, and a retrained member cannot silently leave it stale."""
+    made = average_checkpoints([ROOT / "models" / "grounder-a.pt",
+                                ROOT / "models" / "grounder-d.pt"], [0.7, 0.3])
+    shipped = torch.load(ROOT / "models" / "grounder.pt", map_location="cpu",
+                         weights_only=False)
+    assert shipped["vocab"] == made["vocab"] and shipped["config"] == made["config"]
+    assert [m["weight"] for m in shipped["averaged_from"]] == [0.7, 0.3]
+    assert set(shipped["model"]) == set(made["model"])
+    for name, weight in made["model"].items():
+        assert torch.equal(shipped["model"][name], weight), name
 
 
 def test_the_shipped_models_pick_the_demo_objects(tmp_path: Path) -> None:

@@ -10,11 +10,11 @@ above 0.5), the product over all sentences. Options:
 
 * `checkpoint` — the trained weights: a path, or a list of paths whose listeners are
   read as one (the mean of their scores); relative paths are looked up from the working
-  directory, then from the project root. Default `models/grounder.pt`;
-  `config/ensemble.yaml` reads three more shipped listeners as one: one to three points
-  better on the generated splits, for three times the grounding time, which takes the
-  decision past its 100 ms budget on a 2-core CPU (docs/grounder.md), hence not the
-  default.
+  directory, then from the project root. Default `models/grounder.pt` (the weighted
+  mean of two shipped runs' weights, `saypick train average`); `config/ensemble.yaml`
+  reads three more shipped listeners as one: one to three points better on the
+  generated splits, for three times the grounding time, which takes the decision past
+  its 100 ms budget on a 2-core CPU (docs/grounder.md), hence not the default.
 * `colour_names` — read a colour name the listener never learnt ("crimson", "navy",
   "teal") as the palette colour it means (`colours.py`); default true. False reads every
   word exactly as training did, unknown ones as UNK plus their letter trigrams.
