@@ -13,8 +13,9 @@ above 0.5), the product over all sentences. Options:
   directory, then from the project root. Default `models/grounder.pt` (the weighted
   mean of two shipped runs' weights, `saypick train average`); `config/ensemble.yaml`
   reads three more shipped listeners as one: one to three points better on the
-  generated splits, for three times the grounding time, which takes the decision past
-  its 100 ms budget on a 2-core CPU (docs/grounder.md), hence not the default.
+  generated splits, for two to three times the grounding time, which brings the
+  decision close to its 100 ms budget on a 2-core CPU and past it on slow days
+  (docs/grounder.md), hence not the default.
 * `colour_names` — read a colour name the listener never learnt ("crimson", "navy",
   "teal") as the palette colour it means (`colours.py`); default true. False reads every
   word exactly as training did, unknown ones as UNK plus their letter trigrams.
