@@ -41,8 +41,8 @@ def test_the_default_listener_is_the_average_its_docs_name() -> None:
     assert shipped["vocab"] == made["vocab"] and shipped["config"] == made["config"]
     assert [m["weight"] for m in shipped["averaged_from"]] == [0.7, 0.3]
     assert set(shipped["model"]) == set(made["model"])
-    for name, weight in made["model"].items():
-        assert torch.equal(shipped["model"][name], weight), name
+    for name, weight in made["model"].items():  # to float rounding, whatever the CPU
+        assert torch.allclose(shipped["model"][name], weight, rtol=0, atol=1e-6), name
 
 
 def test_the_shipped_models_pick_the_demo_objects(tmp_path: Path) -> None:
