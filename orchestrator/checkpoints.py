@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import pickle
 from pathlib import Path
 from typing import Any
 
@@ -50,9 +51,18 @@ def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
     partial.replace(path)
 
 
+def load_file(path: str | Path) -> Any:
+    """What torch saved in `path`. A file torch cannot read back (text, an image, a save
+    cut short) is a ValueError that names it; a missing one stays an OSError."""
+    try:
+        return torch.load(Path(path), map_location="cpu", weights_only=False)
+    except (pickle.UnpicklingError, EOFError, RuntimeError) as exc:
+        raise ValueError(f"{path}: not a file torch saved ({exc})") from exc
+
+
 def read_checkpoint(path: str | Path, kind: str, version: int) -> dict[str, Any]:
     """A checkpoint's contents, after checking it is `kind` in format `version`."""
-    data = torch.load(Path(path), map_location="cpu", weights_only=False)
+    data = load_file(path)
     if not isinstance(data, dict) or data.get("kind") != kind:
         raise ValueError(f"{path}: not a checkpoint of the {kind} model")
     if data.get("format") != version:
@@ -67,7 +77,7 @@ def read_training_checkpoint(path: str | Path, kind: str, version: int,
     foreign file is a TrainingError that names the option and the file."""
     try:
         return read_checkpoint(path, kind, version)
-    except (OSError, ValueError, RuntimeError) as exc:  # torch.load: RuntimeError on junk
+    except (OSError, ValueError) as exc:
         raise TrainingError(f"{flag} {path}: {exc}") from exc
 
 
@@ -91,7 +101,7 @@ def load_resume_state(out: Path, epoch: int) -> dict[str, Any] | None:
     path = resume_path(out)
     if not path.is_file():
         return None
-    saved = torch.load(path, map_location="cpu", weights_only=False)
+    saved = load_file(path)
     return saved["optimizer"] if saved.get("epoch") == epoch else None
 
 
@@ -138,9 +148,11 @@ def average_checkpoints(paths: list[str | Path], weights: list[float] | None = N
 
 def _averaging_member(path: str | Path) -> dict[str, Any]:
     try:
-        data = torch.load(Path(path), map_location="cpu", weights_only=False)
-    except (OSError, RuntimeError, EOFError) as exc:
+        data = load_file(path)
+    except OSError as exc:
         raise TrainingError(f"{path}: not a readable checkpoint ({exc})") from exc
+    except ValueError as exc:  # it names the file
+        raise TrainingError(str(exc)) from exc
     if not isinstance(data, dict) or not isinstance(data.get("model"), dict):
         raise TrainingError(f"{path}: not a checkpoint of a trained model")
     return data

@@ -90,6 +90,7 @@ def test_a_detector_averaged_with_itself_finds_the_same_boxes(generated_scenes: 
     ([LISTENER, FINE_TUNED], [1.0], "1 weights for 2 checkpoints"),
     ([LISTENER, FINE_TUNED], [1.0, 0.0], "must be above 0"),
     ([LISTENER, Path("nothing.pt")], None, "nothing.pt: not a readable checkpoint"),
+    ([LISTENER, ROOT / "README.md"], None, "README.md: not a file torch saved"),
 ])
 def test_only_checkpoints_of_one_network_average(paths: list[Path], weights: list[float] | None,
                                                  message: str) -> None:

@@ -321,6 +321,10 @@ def test_a_missing_checkpoint_or_a_bad_option_is_a_clear_error(tmp_path: Path) -
     torch.save({"kind": "something else"}, junk)
     with pytest.raises(ValueError, match="not a checkpoint of the listener model"):
         ListenerGrounder({"checkpoint": str(junk)})
+    text = tmp_path / "notes.txt"  # a file torch never wrote, named by mistake
+    text.write_text("# my notes\n")
+    with pytest.raises(ValueError, match=r"notes.txt: not a file torch saved"):
+        ListenerGrounder({"checkpoint": str(text)})
 
 
 # --- the shipped model ---------------------------------------------------------------
