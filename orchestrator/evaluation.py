@@ -249,8 +249,13 @@ def evaluate_instruction(plugins: Plugins, seen: Observation, spec: InstructionS
     ambiguous = len(chosen) > 1
     correct_after = correct
     if ambiguous:
+        replies = clarification_replies(seen.scenario, spec, dialogue.max_clarifications)
+        if not replies and dialogue.max_clarifications > 0:
+            # asked, and the operator has nothing to answer with: the instruction fails
+            # (SCENARIO_FORMAT.md: "the trial counts as failed when the robot asks")
+            correct_after = False
         sentences = [spec.text]
-        for reply in clarification_replies(seen.scenario, spec, dialogue.max_clarifications):
+        for reply in replies:
             sentences.append(reply)
             again, _ = ground(plugins, frame, seen.detections, sentences)
             still = shortlist(again)

@@ -234,6 +234,34 @@ def test_the_reply_is_an_instruction_written_unique_when_the_target_has_one() ->
     assert clarification_replies(alone, alone.instructions[5], 2) == []  # nothing to say
 
 
+TWINS = """\
+format: 1
+name: twins
+objects:
+  - {id: cube_a, shape: box, size: [0.05, 0.05, 0.05], color: green, box: tl, at: [0, 0]}
+  - {id: cube_b, shape: box, size: [0.05, 0.05, 0.05], color: green, box: br, at: [0, 0]}
+instructions:
+  - {text: "put the green cube in the top right box", target: cube_a, destination: tr}
+  - {text: "move the green cube to the bottom left box", target: cube_b, destination: bl,
+     answers: ["the one in the bottom right box"]}
+"""
+
+
+def test_a_question_nobody_can_answer_fails_the_instruction(tmp_path: Path) -> None:
+    """Two look-alikes: the robot must ask about either. cube_a has no answers and no
+    other instruction, so the simulated operator cannot reply and the instruction fails
+    whatever the first choice was (SCENARIO_FORMAT.md); cube_b's answer settles it."""
+    path = tmp_path / "twins.yaml"
+    path.write_text(TWINS)
+    out_json = tmp_path / "eval.json"
+    done = eval_cli(str(path), "--plugins", ORACLE_LEXICAL, "--json", str(out_json))
+    assert done.returncode == 0, done.stderr
+    lone, answered = json.loads(out_json.read_text())["records"]
+    assert lone["judged_ambiguous"] and answered["judged_ambiguous"]
+    assert lone["correct_after_clarification"] is False
+    assert answered["correct_after_clarification"] is True
+
+
 def test_ap50_ignores_slivers_as_voc_ignores_difficult_objects() -> None:
     whole, sliver, elsewhere = [0, 0, 40, 40], [100, 100, 6, 30], [300, 300, 20, 20]
     ranked_sliver_first = [[(sliver, 0.95), (whole, 0.9)]]
