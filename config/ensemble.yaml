@@ -1,6 +1,6 @@
 # The default configuration with three listeners read as one (their mean score): one to
 # three points better than the default's one listener on the generated splits (level at
-# first try and one instruction behind with clarification on the public files),
+# first try and one instruction ahead with clarification on the public files),
 # for two to three times its grounding time, which takes the decision close to or past
 # the 100 ms budget on a 2-core CPU (docs/grounder.md). Everything else as
 # config/default.yaml.
