@@ -101,7 +101,14 @@ def load_resume_state(out: Path, epoch: int) -> dict[str, Any] | None:
     path = resume_path(out)
     if not path.is_file():
         return None
-    saved = load_file(path)
+    try:
+        saved = load_file(path)
+    except ValueError as exc:  # the training command's error, not a traceback
+        raise TrainingError(f"{exc}; delete it to resume {out} with a fresh optimizer"
+                            ) from exc
+    if not isinstance(saved, dict) or "optimizer" not in saved:
+        raise TrainingError(f"{path}: not an optimizer state; delete it to resume {out} "
+                            "with a fresh optimizer")
     return saved["optimizer"] if saved.get("epoch") == epoch else None
 
 

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from orchestrator import cli
-from orchestrator.checkpoints import average_checkpoints
+from orchestrator.checkpoints import average_checkpoints, load_resume_state, resume_path
 from orchestrator.errors import TrainingError
 from orchestrator.types import BBox, CameraFrame, CameraModel, Detection
 from plugins.detector.ssd.detect import LoadedDetector
@@ -96,3 +96,20 @@ def test_only_checkpoints_of_one_network_average(paths: list[Path], weights: lis
                                                  message: str) -> None:
     with pytest.raises(TrainingError, match=message):
         average_checkpoints([str(p) for p in paths], weights)
+
+
+def test_an_unreadable_optimizer_state_stops_a_resume_with_a_clear_error(tmp_path: Path
+                                                                        ) -> None:
+    """A training checkpoint's optimizer state lives beside it; a broken one names itself
+    and the way out instead of ending the run in a traceback."""
+    out = tmp_path / "grounder.pt"
+    resume_path(out).write_bytes(b"\x00 half a save")
+    with pytest.raises(TrainingError, match=r"grounder.resume.pt: not a file torch saved.*"
+                                            r"delete it to resume"):
+        load_resume_state(out, 3)
+    torch.save({"epoch": 3}, resume_path(out))
+    with pytest.raises(TrainingError, match="not an optimizer state"):
+        load_resume_state(out, 3)
+    torch.save({"epoch": 3, "optimizer": {"state": {}}}, resume_path(out))
+    assert load_resume_state(out, 3) == {"state": {}}
+    assert load_resume_state(out, 4) is None  # another epoch's state: a fresh optimizer
