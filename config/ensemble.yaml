@@ -22,6 +22,9 @@ dialogue:
   object_margin: 0.05     # candidates within this of the best target score are "ambiguous"
                           # (half the listener's training margin: bench/ambiguity_margin.py)
   box_margin: 0.1         # likewise for destination boxes
+  ask_objectness: 0.8     # a candidate whose box the detector scored below this (a demoted
+                          # second box, a half box) may be chosen but is not asked about
+                          # (docs/grounder.md, "Ambiguity margins")
 
 task:
   pick_retries: 1               # re-tries after a failed pressure check

@@ -141,6 +141,9 @@ def build_parser() -> argparse.ArgumentParser:
                           help="target ambiguity margin (default: the config's dialogue)")
     evaluate.add_argument("--box-margin", type=float, metavar="M",
                           help="destination ambiguity margin (default: the config's dialogue)")
+    evaluate.add_argument("--ask-objectness", type=float, metavar="S",
+                          help="least objectness of a box the robot asks about besides the "
+                               "best (default: the config's dialogue; 0 asks about all)")
     evaluate.add_argument("--misses", metavar="DIR",
                           help="write a picture of every instruction it got wrong (at first "
                                "try, after the answers, or the box) into DIR")
@@ -482,7 +485,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from orchestrator.pictures import is_miss
 
     config = evaluation.eval_config(args.config, args.plugins, args.object_margin,
-                                    args.box_margin)
+                                    args.box_margin, ask_objectness=args.ask_objectness)
     scenarios = evaluation.load_scenarios(args.scenarios)
     misses = Path(args.misses) if args.misses else None
     result = evaluation.evaluate(scenarios, config, progress=not args.quiet, misses=misses)

@@ -5,7 +5,7 @@ robot_id: sim-1
 plugins:
   robot: pybullet                 # a name ...
   planner: {name: ompl, options: {planning_time_s: 1.0}}   # ... or a name with options
-dialogue: {max_clarifications: 2, object_margin: 0.05, box_margin: 0.1}
+dialogue: {max_clarifications: 2, object_margin: 0.05, box_margin: 0.1, ask_objectness: 0.8}
 task: {pick_retries: 1, pressure_threshold_kpa: -30.0, seal_timeout_s: 1.0}
 bus: {enabled: true, mode: peer, listen: [tcp/127.0.0.1:7557], multicast_scouting: false}
 ```
@@ -43,6 +43,10 @@ class DialogueConfig:
     # grounder's files set 0.1, its full margin).
     object_margin: float = 0.05
     box_margin: float = 0.1
+    # A candidate within the margin makes the robot ask only when the detector scored its
+    # box at least this (or at least the best candidate's score, where that is lower):
+    # demoted second boxes and half boxes may still be chosen, but are not asked about.
+    ask_objectness: float = 0.8
     answer_timeout_s: float = 60.0  # how long `serve` waits for a reply on the bus
 
 
@@ -66,6 +70,7 @@ class Config:
 
 
 _TOP_KEYS = {"robot_id", "plugins", "dialogue", "task", "bus"}
+_FRACTIONS = {"ask_objectness"}  # settings that compare with a detector's score in [0, 1]
 _TYPE_WORDS = {int: "an integer", float: "a number", bool: "true or false", str: "a string"}
 
 
@@ -98,6 +103,10 @@ def _section(cls: type, raw: Any, key: str, source: str) -> Any:
     for name, value in values.items():
         if isinstance(value, int | float) and name != "pressure_threshold_kpa" and value < 0:
             raise ConfigError(f"{source}: '{key}.{name}' must not be negative")
+    for name in sorted(_FRACTIONS & values.keys()):
+        if values[name] > 1.0:
+            raise ConfigError(f"{source}: '{key}.{name}' is an objectness, from 0 to 1, "
+                              f"not {values[name]!r}")
     return section
 
 

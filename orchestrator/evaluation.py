@@ -37,7 +37,7 @@ from orchestrator.types import (
     Scenario,
 )
 from plugins.detector.ssd.metrics import average_precision
-from states.ground import candidates
+from states.ground import asked_about, candidates
 from training.generate import image_boxes
 from training.instructions import MIN_VISIBLE_PX_512
 
@@ -84,6 +84,7 @@ def eval_config(
     object_margin: float | None = None,
     box_margin: float | None = None,
     registry: PluginRegistry | None = None,
+    ask_objectness: float | None = None,
 ) -> Config:
     """The configuration file (default: the shipped one) with the command line's choices.
 
@@ -106,6 +107,11 @@ def eval_config(
         if not math.isfinite(value) or value < 0:
             raise SaypickError(f"{flag} must be a number >= 0, not {value}")
         margins[key] = float(value)
+    if ask_objectness is not None:
+        if not 0.0 <= ask_objectness <= 1.0:  # also refuses nan
+            raise SaypickError(f"--ask-objectness is an objectness, from 0 to 1, "
+                               f"not {ask_objectness}")
+        margins["ask_objectness"] = float(ask_objectness)
     return dataclasses.replace(config, plugins=plugins,
                                dialogue=dataclasses.replace(config.dialogue, **margins))
 
@@ -237,7 +243,10 @@ def evaluate_instruction(plugins: Plugins, seen: Observation, spec: InstructionS
 
     def shortlist(grounding: Grounding) -> list[int]:
         scores = list(grounding.object_scores)
-        return candidates(scores, dialogue.object_margin) if scores else []
+        if not scores:
+            return []
+        return asked_about(candidates(scores, dialogue.object_margin), seen.detections,
+                           dialogue.ask_objectness)
 
     frame = retaken(seen.frame)  # this instruction's own look; its clarifications share it
     grounding, ground_ms = ground(plugins, frame, seen.detections, [spec.text])
@@ -428,6 +437,7 @@ def format_tables(result: EvalResult) -> str:
     lines = [
         f"saypick eval: {n} instructions in {scenes}; detector {p['detector']}, grounder "
         f"{p['grounder']}; margins object {d.object_margin:g}, box {d.box_margin:g}; "
+        f"asks about boxes scored >= {d.ask_objectness:g}; "
         f"at most {d.max_clarifications} clarifications",
         "",
         f"{'':<40}{'ours':>8}{'paper':>8}{'n':>9}",

@@ -1,7 +1,8 @@
 """ground: find the target object and the destination box the sentences describe.
 
 Candidates scoring within a margin of the best are indistinguishable (the paper's rule),
-so more than one of them means asking.
+so more than one of them means asking, unless the others' boxes are ones the detector
+itself doubts (`dialogue.ask_objectness`).
 """
 
 from __future__ import annotations
@@ -9,7 +10,7 @@ from __future__ import annotations
 import time
 
 from orchestrator.context import Outcome, TaskContext
-from orchestrator.types import BOX_CODES, BOX_NAMES
+from orchestrator.types import BOX_CODES, BOX_NAMES, Detection
 
 NAME = "ground"
 OUTCOMES = {
@@ -42,7 +43,8 @@ def run(ctx: TaskContext) -> Outcome:
         )
     ctx.grounding = grounding
     margins = ctx.config.dialogue
-    objects = candidates(list(grounding.object_scores), margins.object_margin)
+    objects = asked_about(candidates(list(grounding.object_scores), margins.object_margin),
+                          ctx.detections, margins.ask_objectness)
     box_scores = [grounding.destination_scores.get(code, float("-inf")) for code in BOX_CODES]
     boxes = [BOX_CODES[i] for i in candidates(box_scores, margins.box_margin)]
     ctx.target_index = objects[0]
@@ -68,6 +70,19 @@ def candidates(scores: list[float], margin: float) -> list[int]:
     best = max(scores)
     order = sorted(range(len(scores)), key=lambda i: -scores[i])
     return [i for i in order if scores[i] >= best - margin]
+
+
+def asked_about(objects: list[int], detections: list[Detection], floor: float) -> list[int]:
+    """Of the candidates `objects` (best first), the ones worth a question: the best, and
+    each other whose box the detector scored at least `floor`, or at least the best's
+    score where that is lower. The detector keeps second boxes on an object and half
+    boxes, demoted, so that a pile's objects can still be chosen; asking which of two
+    boxes on one object is meant wastes the operator's answer, and where a file gives
+    none, the instruction."""
+    if len(objects) < 2:
+        return list(objects)
+    bar = min(floor, detections[objects[0]].score)
+    return [objects[0]] + [i for i in objects[1:] if detections[i].score >= bar]
 
 
 def question(ctx: TaskContext, objects: list[int], boxes: list[str]) -> str:

@@ -152,6 +152,10 @@ def test_bad_options_name_the_plugin(tmp_path: Path) -> None:
             "'dialogue.max_clarifications' must be an integer",
         ),
         (lambda r: r["task"].update(retries=2), "unknown key 'task.retries'"),
+        (
+            lambda r: r["dialogue"].update(ask_objectness=80),
+            "'dialogue.ask_objectness' is an objectness, from 0 to 1, not 80.0",
+        ),
         (lambda r: r.update(robot_id="my robot"), "'robot_id' must match"),
     ],
 )

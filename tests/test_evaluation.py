@@ -182,6 +182,8 @@ def test_bad_input_is_exit_2_with_the_file_named(tmp_path: Path,
     assert "holds no *.yaml scenario file" in capsys.readouterr().err
     assert cli.main(["eval", str(DEMO), "--object-margin", "-1"]) == 2
     assert "--object-margin must be a number >= 0" in capsys.readouterr().err
+    assert cli.main(["eval", str(DEMO), "--ask-objectness", "1.5"]) == 2
+    assert "--ask-objectness is an objectness, from 0 to 1" in capsys.readouterr().err
 
 
 PROTOCOL = """\

@@ -80,3 +80,21 @@ def test_graph_draws_an_image_with_graphviz(tmp_path: Path) -> None:
     out = tmp_path / "machine.png"
     assert main(["graph", "--output", str(out)]) == 0
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_robot_asks_about_look_alikes_not_about_boxes_its_detector_doubts() -> None:
+    from orchestrator.types import BBox, Detection
+    from states.ground import asked_about
+
+    def boxes(*scores: float) -> list[Detection]:
+        return [Detection(BBox(10.0 * i, 0.0, 8.0, 8.0), s) for i, s in enumerate(scores)]
+
+    # a sure look-alike within the margin is asked about; a demoted second box is not
+    assert asked_about([0, 1, 2], boxes(0.99, 0.97, 0.3), 0.8) == [0, 1]
+    assert asked_about([0, 2], boxes(0.99, 0.97, 0.3), 0.8) == [0]
+    # a weak best candidate still competes with the boxes scored at least as well as it
+    assert asked_about([2, 0], boxes(0.99, 0.97, 0.3), 0.8) == [2, 0]
+    assert asked_about([2, 3], boxes(0.99, 0.97, 0.3, 0.25), 0.8) == [2]
+    # a detector whose scores never reach the floor (another plugin's scale) still asks
+    assert asked_about([0, 1], boxes(0.5, 0.5), 0.8) == [0, 1]
+    assert asked_about([0, 1], boxes(0.99, 0.3), 0.0) == [0, 1]  # 0: every candidate
