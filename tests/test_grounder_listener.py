@@ -422,7 +422,8 @@ def test_listeners_given_as_a_list_score_as_the_mean_of_each_alone(
         return grounder.grounder_ground(sentences=sentences, frame=frame,
                                         detections=detections)
 
-    sentences = ["put the small blue one in the top left box", "it is the one near the red can"]
+    # no rank and no relation: those are read once, on the mean (below)
+    sentences = ["put the small blue one in the top left box", "it is the one in the left box"]
     each = [ground(g, sentences) for g in alone]
     assert each[0].object_scores != each[1].object_scores  # several listeners, not one again
     together = ground(ensemble, sentences)
@@ -476,7 +477,9 @@ def test_teachers_read_a_training_batch_as_the_plugin_reads_the_frame(
     frame, detections, record = _frame_and_boxes(generated_scenes)
     assert record["name"] == scenes[0].name
     assert int(batch.scenes.mask[0].sum()) == len(detections)
-    ensemble = ListenerGrounder({"checkpoint": paths})
+    # the network's reading: ranks and relations read outside it are not what is taught
+    ensemble = ListenerGrounder({"checkpoint": paths, "read_ranks": False,
+                                 "read_relations": False})
     for j, text in enumerate(batch.texts[0]):
         alone = ensemble.grounder_ground(sentences=[text], frame=frame, detections=detections)
         n = len(alone.object_scores)

@@ -32,6 +32,11 @@ above 0.5), the product over all sentences. Options:
   network, which reads ranks worst of all (`ranks.py`); where the two readings disagree
   the robot asks. In a reply ("no, the second one from the top") the rank counts among
   the candidates asked about. Default true.
+* `read_relations` — read a relation to a neighbour ("the can next to the mug", "the
+  book under the red box", "the cup left of the bottle") as the member of the group the
+  rest of the sentence fits that stands so to what the neighbour's words fit, rather
+  than leaving it to the network alone (`relations.py`); where the two readings
+  disagree the robot asks. Default true.
 * `drop_hesitations` — leave hesitation sounds ("uh", "um", "er", "hmm") and "you know"
   out of every sentence, and keep a small word said twice in a row ("the the") once, as
   spoken instructions carry them and the typed ones the listener learnt from do not
@@ -52,7 +57,7 @@ from plugins.grounder.listener.neighbours import DEFAULT_SIMILARITY
 
 OPTION_DEFAULTS: dict[str, Any] = {"checkpoint": "models/grounder.pt", "colour_names": True,
                                    "word_neighbours": True, "drop_hesitations": True,
-                                   "read_ranks": True,
+                                   "read_ranks": True, "read_relations": True,
                                    "neighbour_similarity": DEFAULT_SIMILARITY}
 TRAIN_HINT = ("saypick train grounder --data data --out models/grounder.pt "
               "(after `saypick data generate --split train` and `--split val`)")
@@ -69,6 +74,7 @@ class ListenerGrounder:
         colour_names = flag_option(owner, options, OPTION_DEFAULTS, "colour_names")
         drop_hesitations = flag_option(owner, options, OPTION_DEFAULTS, "drop_hesitations")
         read_ranks = flag_option(owner, options, OPTION_DEFAULTS, "read_ranks")
+        read_relations = flag_option(owner, options, OPTION_DEFAULTS, "read_relations")
         similarity: float | None = number_option(owner, options, OPTION_DEFAULTS,
                                                  "neighbour_similarity", 0.0, 1.0)
         if not flag_option(owner, options, OPTION_DEFAULTS, "word_neighbours"):
@@ -101,7 +107,7 @@ class ListenerGrounder:
         for path in self.checkpoints:
             try:
                 members.append(LoadedListener.from_checkpoint(path, colour_names, similarity,
-                                                              read_ranks))
+                                                              read_ranks, read_relations))
             except (OSError, RuntimeError, KeyError, ValueError) as exc:
                 raise ValueError(f"{owner}: cannot load {path}: {exc}") from exc
         self.listener = ListenerEnsemble(members)

@@ -28,10 +28,20 @@ from plugins.grounder.listener.ranks import (
     rank_phrase,
     reply_scores,
 )
+from plugins.grounder.listener.relations import (
+    RelationPhrase,
+    box_tops,
+    relation_fits,
+    relation_phrase,
+)
 from plugins.grounder.listener.sentence import SentenceEncoder, shared_encoder
 from plugins.grounder.listener.text import Vocabulary
 
 SURE_DESTINATION = 0.5  # below this the instruction's own box guess yields to the replies
+# How much a group member's relation to the neighbour weighs beside the network's own
+# score: each member loses twice its fit's shortfall from the best-fitting member's
+# (measured against 1.0 and the rank's way of leading, docs/grounder.md)
+RELATION_WEIGHT = 2.0
 
 
 def first_reading(readers: list[Callable[[str], str | None]]) -> Callable[[str], str | None]:
@@ -63,6 +73,7 @@ class SentenceReading:
 
     scores: np.ndarray  # (sentences, boxes): each sentence's cosine score per candidate
     rests: np.ndarray  # (ranked sentences, boxes): each ranked one without its rank words
+    extra: np.ndarray  # (extra texts, boxes): the relations' parts (relations.py)
     ids: torch.Tensor  # the sentences' words and trigrams, for the destination head
     grams: torch.Tensor
     vectors: torch.Tensor | None  # the sentence encoder's, where the listener has one
@@ -105,6 +116,8 @@ class LoadedListener:
     sentences: SentenceEncoder | None = None
     # read "the second can from the left" as a rank among "the can"s (ranks.py)
     read_ranks: bool = True
+    # read "the can next to the mug" as the can beside what "the mug" fits (relations.py)
+    read_relations: bool = True
     # The last frame's candidate features and vectors: a clarification grounds the same
     # frame and boxes again with one more sentence, and these are most of the cost.
     _seen: _Seen | None = field(default=None, repr=False)
@@ -112,12 +125,15 @@ class LoadedListener:
     @classmethod
     def from_checkpoint(cls, path: str | Path, colour_names: bool = True,
                         neighbour_similarity: float | None = None,
-                        read_ranks: bool = True) -> LoadedListener:
+                        read_ranks: bool = True, read_relations: bool = True
+                        ) -> LoadedListener:
         """`colour_names`: read a colour name it never learnt as its palette colour's
         word (colours.py); `neighbour_similarity`: read another word it never learnt as
         the learnt word nearest in meaning, when at least this close (neighbours.py);
-        `read_ranks`: read an ordinal as a rank along a side (ranks.py). The plugin does
-        all three by default; with none, sentences are read exactly as in training."""
+        `read_ranks`: read an ordinal as a rank along a side (ranks.py);
+        `read_relations`: read a relation to a neighbour as the group member beside what
+        the neighbour's words fit (relations.py). The plugin does all of these by default;
+        with none, sentences are read exactly as in training."""
         data = read_checkpoint(path, "listener", CHECKPOINT_FORMAT)
         model = Listener(ListenerConfig(**data["config"]))
         model.load_state_dict(data["model"])
@@ -129,7 +145,7 @@ class LoadedListener:
         if neighbour_similarity is not None:
             readers.append(WordNeighbours(data["vocab"], neighbour_similarity))
         vocab = Vocabulary(data["vocab"], aliases=first_reading(readers) if readers else None)
-        return cls(model, vocab, meta, encoder, read_ranks)
+        return cls(model, vocab, meta, encoder, read_ranks, read_relations)
 
     def ground(self, sentences: list[str], rgb: np.ndarray, depth: np.ndarray,
                boxes: list[list[float]]) -> tuple[list[float], list[float]]:
@@ -138,17 +154,20 @@ class LoadedListener:
 
     @torch.no_grad()
     def read_sentences(self, sentences: list[str], phrases: list[RankPhrase | None],
-                       read: FrameReading) -> SentenceReading:
-        """The network's scores of every sentence, and of every ranked one again without
-        its rank words (`phrases`, one per sentence), for the frame and boxes of `read`."""
+                       read: FrameReading, extra: list[str] | None = None
+                       ) -> SentenceReading:
+        """The network's scores of every sentence, of every ranked one again without
+        its rank words (`phrases`, one per sentence), and of the `extra` texts, for the
+        frame and boxes of `read`."""
         seen = self._read(read)
         rests = [p.rest for p in phrases if p is not None]
-        ids, grams = self.vocab.encode(sentences + rests)
-        vectors = self.sentences.encode(sentences + rests) if self.sentences is not None else None
+        texts = sentences + rests + list(extra or [])
+        ids, grams = self.vocab.encode(texts)
+        vectors = self.sentences.encode(texts) if self.sentences is not None else None
         scores = self.model.scores(seen.batch, ids[None], grams[None], seen.encoded,
                                    vectors[None] if vectors is not None else None)[0].numpy()
-        n = len(sentences)
-        return SentenceReading(scores[:n], scores[n:], ids[:n], grams[:n],
+        n, r = len(sentences), len(sentences) + len(rests)
+        return SentenceReading(scores[:n], scores[n:r], scores[r:], ids[:n], grams[:n],
                                vectors[:n] if vectors is not None else None,
                                seen.features.quadrant)
 
@@ -204,10 +223,17 @@ def ground_together(members: list[LoadedListener], sentences: list[str], rgb: np
     read = FrameReading(rgb, depth, boxes)
     phrases = ([rank_phrase(s) for s in sentences] if members[0].read_ranks
                else [None] * len(sentences))
-    readings = [member.read_sentences(sentences, phrases, read) for member in members]
+    # a sentence's relation to a neighbour, where it names no rank (relations.py)
+    related = [relation_phrase(s) if members[0].read_relations and p is None else None
+               for s, p in zip(sentences, phrases, strict=True)]
+    extra = [t for r in related if r is not None for t in (r.rest, r.anchor)]
+    readings = [member.read_sentences(sentences, phrases, read, extra) for member in members]
     scores = np.mean([r.scores for r in readings], axis=0).astype(np.float32)
     rests = np.mean([r.rests for r in readings], axis=0).astype(np.float32)
     scores = ranks_read(phrases, scores, rests, read.boxes)
+    if extra:
+        parts = np.mean([r.extra for r in readings], axis=0).astype(np.float32)
+        scores = relations_read(related, scores, parts, read)
     total = scores.sum(0)
     best = int(total.argmax())
     probs = np.mean([m.destinations(r, best) for m, r in zip(members, readings, strict=True)],
@@ -219,6 +245,23 @@ def ground_together(members: list[LoadedListener], sentences: list[str], rgb: np
         logs = torch.log(torch.from_numpy(probs).clamp(min=1e-6)).sum(0)
         destination = torch.softmax(logs, -1)
     return [float(v) for v in total], [float(v) for v in destination]
+
+
+def relations_read(related: list[RelationPhrase | None], scores: np.ndarray,
+                   parts: np.ndarray, read: FrameReading) -> np.ndarray:
+    """Each sentence's scores with its relation to a neighbour read (relations.py):
+    `parts` holds, in order, the scores of each related sentence without the relation
+    and of the neighbour's words."""
+    scores = scores.copy()
+    tops = box_tops(read.heights, read.boxes)
+    found = [(i, r) for i, r in enumerate(related) if r is not None]
+    for k, (i, phrase) in enumerate(found):
+        fitted = relation_fits(phrase, parts[2 * k], parts[2 * k + 1], read.boxes, tops)
+        if fitted is None:
+            continue
+        group, fit = fitted
+        scores[i][group] += RELATION_WEIGHT * (fit - fit.max())
+    return scores
 
 
 def ranks_read(phrases: list[RankPhrase | None], scores: np.ndarray, rests: np.ndarray,
