@@ -236,6 +236,20 @@ def rank_phrase(sentence: str) -> RankPhrase | None:
     return None
 
 
+def group_of(scores: np.ndarray, boxes: np.ndarray, window: float) -> list[int]:
+    """The candidates scoring within `window` of the best, best first, leaving out a box
+    overlapping a better one by DUPLICATE_IOU (a second box on one object)."""
+    order = np.argsort(-scores)
+    candidates = [BBox(*map(float, box)) for box in boxes]
+    group: list[int] = []
+    for i in order:
+        if scores[i] < scores[order[0]] - window:
+            break
+        if all(candidates[i].iou(candidates[j]) < DUPLICATE_IOU for j in group):
+            group.append(int(i))
+    return group
+
+
 def pick_by_rank(phrase: RankPhrase, rest_scores: np.ndarray, scores: np.ndarray,
                  boxes: np.ndarray, window: float = RANK_WINDOW,
                  place_cost: float = PLACE_COST) -> tuple[int, int] | None:
@@ -246,14 +260,7 @@ def pick_by_rank(phrase: RankPhrase, rest_scores: np.ndarray, scores: np.ndarray
     reading mends a near miss in the order (a box half over an object, a member the
     window let in). Boxes are [x, y, w, h] pixels. None when the group is too small for
     the rank."""
-    order = np.argsort(-rest_scores)
-    candidates = [BBox(*map(float, box)) for box in boxes]
-    group: list[int] = []
-    for i in order:
-        if rest_scores[i] < rest_scores[order[0]] - window:
-            break
-        if all(candidates[i].iou(candidates[j]) < DUPLICATE_IOU for j in group):
-            group.append(int(i))
+    group = group_of(rest_scores, boxes, window)
     if len(group) < max(2, abs(phrase.rank)) or (phrase.rank == 0 and len(group) % 2 == 0):
         return None  # no such place, or no one middle
     centre_x = boxes[group, 0] + boxes[group, 2] / 2

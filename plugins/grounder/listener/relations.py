@@ -33,7 +33,7 @@ import numpy as np
 from orchestrator.scenario import PALETTE
 from orchestrator.types import BBox
 from plugins.grounder.listener.colours import colour_alias
-from plugins.grounder.listener.ranks import DUPLICATE_IOU, RANK_WINDOW
+from plugins.grounder.listener.ranks import DUPLICATE_IOU, RANK_WINDOW, group_of
 from plugins.grounder.listener.text import tokenize
 
 # the words of each relation, longest first where one holds another
@@ -199,18 +199,12 @@ def relation_fits(phrase: RelationPhrase, rest_scores: np.ndarray,
     in the relation to a candidate the neighbour's words fit: its best over the other
     candidates of (neighbour's fit - COST x cost). None when the group has one member:
     the rest of the sentence already singles it out."""
-    order = np.argsort(-rest_scores)
-    candidates = [BBox(*map(float, box)) for box in boxes]
-    group: list[int] = []
-    for i in order:
-        if rest_scores[i] < rest_scores[order[0]] - window:
-            break
-        if all(candidates[i].iou(candidates[j]) < DUPLICATE_IOU for j in group):
-            group.append(int(i))
+    group = group_of(rest_scores, boxes, window)
     if len(group) < 2:
         return None
     cost = relation_cost(phrase.relation, boxes, tops)
     fit = np.asarray(anchor_scores, np.float32)[None] - COST * cost[group]  # (G, N)
+    candidates = [BBox(*map(float, box)) for box in boxes]
     for row, member in enumerate(group):  # a neighbour is another object
         same = [j for j in range(len(boxes))
                 if j == member or candidates[j].iou(candidates[member]) >= DUPLICATE_IOU]
