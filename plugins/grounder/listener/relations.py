@@ -91,7 +91,8 @@ INTO = frozenset({"in", "into", "to", "onto", "inside"})
 ARTICLES = frozenset({"the", "a", "an", "that", "this"})
 GAP_SCALE = 100.0  # pixels: a gap this wide between two boxes costs one unit
 NEARER = 0.2  # per unit of the distance between the middles, for "next to"
-COST = 0.1  # score per unit of cost: a wrong side (one unit) weighs a training margin
+COST = 0.1  # score per unit of cost: a wrong side (one unit) weighs a training margin,
+# before RELATION_WEIGHT (inference.py) doubles every shortfall
 
 
 @dataclass(frozen=True)
