@@ -34,9 +34,10 @@ above 0.5), the product over all sentences. Options:
   the candidates asked about. Default true.
 * `read_relations` — read a relation to a neighbour ("the can next to the mug", "the
   book under the red box", "the cup left of the bottle") as the member of the group the
-  rest of the sentence fits that stands so to what the neighbour's words fit, rather
-  than leaving it to the network alone (`relations.py`); where the two readings
-  disagree the robot asks. Default true.
+  rest of the sentence fits that stands so to what the neighbour's words fit, beside
+  the network's own reading (`relations.py`): each member's score loses what its place
+  falls short of the best-placed member's, so where the two readings end close the
+  robot asks. Default true.
 * `drop_hesitations` — leave hesitation sounds ("uh", "um", "er", "hmm") and "you know"
   out of every sentence, and keep a small word said twice in a row ("the the") once, as
   spoken instructions carry them and the typed ones the listener learnt from do not
