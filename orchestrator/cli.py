@@ -203,6 +203,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "option for each; e.g. the three of config/ensemble.yaml)")
     gr.add_argument("--distill-weight", type=float, default=1.0, metavar="W",
                     help="weight of the teachers' rankings beside the hinges (default 1)")
+    gr.add_argument("--colour-weight", type=float, default=0.0, metavar="W",
+                    help="weight of a second hinge over the wrong objects of the target's "
+                    "colour and another kind (default 0: as the shipped runs)")
     gr.set_defaults(func=cmd_train_grounder)
     avg = train_sub.add_parser(
         "average", help="one checkpoint from the weighted mean of several trained from one "
@@ -540,7 +543,8 @@ def cmd_train_grounder(args: argparse.Namespace) -> int:
         max_scenes=args.max_scenes, seed=args.seed, resume=args.resume, init=args.init,
         detector=args.detector, max_minutes=args.max_minutes, lr=args.lr,
         sentence_encoder=args.sentence_encoder, word_dropout=args.word_dropout, crop=args.crop,
-        teachers=args.teacher, distill_weight=args.distill_weight, progress=not args.quiet))
+        teachers=args.teacher, distill_weight=args.distill_weight,
+        colour_weight=args.colour_weight, progress=not args.quiet))
     print(f"saypick: {args.out}: {result['epoch']} epochs trained")
     return EXIT_OK
 

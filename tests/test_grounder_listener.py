@@ -30,12 +30,14 @@ from plugins.grounder.listener.text import (
     word_ngrams,
 )
 from plugins.grounder.listener.train import (
+    COLOR_NAMES,
     AttributeHeads,
     GrounderTrainOptions,
     Scene,
     Sentence,
     TrainingError,
     batch_loss,
+    colour_mates,
     detector_candidates,
     detector_proposer,
     load_split,
@@ -122,6 +124,36 @@ def test_an_ambiguous_sentence_is_penalised_only_when_a_look_alike_falls_far_beh
     # a unique sentence has no look-alikes, whatever the other objects score
     assert float(lookalike_loss(far, target, torch.tensor([[[True, False, False],
                                                             [False, True, False]]]))) == 0.0
+
+
+def test_the_colour_hinge_weighs_wrong_objects_of_the_targets_colour_and_another_kind(
+        ) -> None:
+    # a red duck asked for, beside a red cube, a blue duck, a red duck the sentence also
+    # fits, and an object whose colour is its own look (unknown to the labels)
+    colours = np.zeros((5, len(COLOR_NAMES)), np.float32)
+    red, blue = COLOR_NAMES.index("red"), COLOR_NAMES.index("blue")
+    colours[[0, 1, 3], red] = 1
+    colours[2, blue] = 1
+    colours[4] = -1
+    boxes = np.array([[0, 0, 10, 10], [12, 0, 10, 10], [24, 0, 10, 10], [36, 0, 10, 10],
+                      [48, 0, 10, 10]], np.float32)
+    duck, cube = 0, 1
+    scene = Scene("mates", np.zeros((64, 64, 3), np.uint8), np.zeros((64, 64), np.float16),
+                  boxes, np.array([duck, cube, duck, duck, cube]), colours)
+    scene.sentences = [Sentence("the red duck", 0, 0, [0, 3], [], False)]
+    batch = make_batch([scene], Vocabulary.build(["the red duck"]), 1,
+                       np.random.default_rng(0), jitter=False)
+    wrong = batch.scenes.mask[:, None, :] & ~batch.fits
+    assert colour_mates(batch, wrong)[0, 0].tolist() == [False, True, False, False, False]
+    torch.manual_seed(0)
+    model = Listener(ListenerConfig(vocab_size=8))
+    model.eval()  # no word dropout: both readings score alike
+    plain_loss, plain = batch_loss(model, batch)
+    loss, weighed = batch_loss(model, batch, colour_weight=2.0)
+    # an untrained network scores every object about alike: the cube is within the margin
+    assert "colour_mates" not in plain and weighed["colour_mates"] > 0.05
+    assert float(loss.detach()) == pytest.approx(float(plain_loss.detach())
+                                             + 2 * weighed["colour_mates"])
 
 
 def _two_object_scene() -> Scene:

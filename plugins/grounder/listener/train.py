@@ -126,6 +126,9 @@ class GrounderTrainOptions:
     # listeners whose mean scores the student also learns to give (distill.py)
     teachers: list[str] = field(default_factory=list)
     distill_weight: float = 1.0
+    # weight of the hinge over wrong objects of the target's colour and another kind
+    # (colour_mates); 0 trains as the shipped runs were trained
+    colour_weight: float = 0.0
     weight_decay: float = 1e-4
     min_pixels: int = 30
     progress: bool = True
@@ -432,9 +435,24 @@ def lookalike_loss(scores: torch.Tensor, target: torch.Tensor, fits: torch.Tenso
     return gaps.sum() / lookalike.sum().clamp(min=1)
 
 
+def colour_mates(batch: Batch, wrong_object: torch.Tensor) -> torch.Tensor:
+    """(B, K, N): the wrong objects of each sentence that share a colour with its target
+    and are another kind (a red box beside the red duck asked for). The object hinge
+    averages them with every other wrong object, and the network learnt to let colour
+    outweigh kind: on the public files such a pair scored within 0.01-0.04."""
+    target_kind = batch.kinds.gather(1, batch.target)  # (B, K)
+    other_kind = (batch.kinds[:, None, :] != target_kind[..., None]) & \
+        (batch.kinds[:, None, :] >= 0)
+    c = batch.colors.shape[2]
+    target_colours = batch.colors.gather(1, batch.target[..., None].expand(-1, -1, c))
+    shared = ((batch.colors[:, None, :, :] > 0) & (target_colours[:, :, None, :] > 0)).any(-1)
+    return wrong_object & other_kind & shared
+
+
 def batch_loss(model: Listener, batch: Batch, hardest: float = HARDEST_WEIGHT,
                attributes: AttributeHeads | None = None,
                teacher: TeacherTargets | None = None, distill_weight: float = 1.0,
+               colour_weight: float = 0.0,
                ) -> tuple[torch.Tensor, dict[str, float]]:
     encoded = model.objects(batch.scenes)
     scores = model.scores(batch.scenes, batch.ids, batch.grams, encoded,
@@ -481,6 +499,10 @@ def batch_loss(model: Listener, batch: Batch, hardest: float = HARDEST_WEIGHT,
     parts = {"object": loss_object, "sentence": loss_sentence,
              "clarified": loss_clarified, "lookalike": loss_lookalike,
              "destination": loss_destination}
+    if colour_weight:  # (e) a colour-mate of another kind, weighed on its own
+        parts["colour_mates"] = _hinge(positive, scores, colour_mates(batch, wrong_object),
+                                       hardest)
+        total = total + colour_weight * parts["colour_mates"]
     if teacher is not None:  # the teachers' rankings (distill.py)
         real = mask[:, None, :]
         parts["taught"] = ranking_loss(scores, teacher.scores, valid[..., None] & real)
@@ -615,6 +637,8 @@ def _validate(options: GrounderTrainOptions) -> None:
         raise TrainingError(f"--word-dropout must be in [0, 1), not {options.word_dropout}")
     if options.distill_weight < 0 or not math.isfinite(options.distill_weight):
         raise TrainingError(f"--distill-weight must be 0 or more, not {options.distill_weight}")
+    if options.colour_weight < 0 or not math.isfinite(options.colour_weight):
+        raise TrainingError(f"--colour-weight must be 0 or more, not {options.colour_weight}")
     if options.crop is not None and not 8 <= options.crop <= 128:
         raise TrainingError(f"--crop must be 8 to 128 pixels, not {options.crop}")
     if not (Path(options.data) / "train").is_dir():
@@ -635,6 +659,7 @@ def train(options: GrounderTrainOptions, log: Any = None) -> dict[str, Any]:
         options.teachers = list(state["options"].get("teachers") or options.teachers)
         options.distill_weight = state["options"].get("distill_weight",
                                                       options.distill_weight)
+        options.colour_weight = state["options"].get("colour_weight", options.colour_weight)
     proposer = detector_proposer(options.detector) if options.detector else None
     teachers = Teachers(options.teachers) if options.teachers else None
     scenes = load_split(Path(options.data) / "train", options.min_pixels, options.max_scenes,
@@ -719,7 +744,7 @@ def train(options: GrounderTrainOptions, log: Any = None) -> dict[str, Any]:
                 min(1.0, global_step / (HARDEST_RAMP * steps_per_epoch))
             taught = teachers.read(batch) if teachers is not None else None
             loss, parts = batch_loss(model, batch, HARDEST_WEIGHT * ramp, heads, taught,
-                                     options.distill_weight)
+                                     options.distill_weight, options.colour_weight)
             optimizer.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
