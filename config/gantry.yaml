@@ -19,6 +19,9 @@ dialogue:
   ask_objectness: 0.8     # a candidate whose box the detector scored below this (a demoted
                           # second box, a half box) may be chosen but is not asked about
                           # (docs/grounder.md, "Ambiguity margins")
+  firm_objectness: 0.5    # a best box scored below this gives way to a box scored at least
+                          # this on the same spot (half of the smaller box) within the
+                          # object margin: a sure box over a half box (same section)
 
 task:
   pick_retries: 1               # re-tries after a failed pressure check

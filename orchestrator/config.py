@@ -5,7 +5,8 @@ robot_id: sim-1
 plugins:
   robot: pybullet                 # a name ...
   planner: {name: ompl, options: {planning_time_s: 1.0}}   # ... or a name with options
-dialogue: {max_clarifications: 2, object_margin: 0.05, box_margin: 0.1, ask_objectness: 0.8}
+dialogue: {max_clarifications: 2, object_margin: 0.05, box_margin: 0.1, ask_objectness: 0.8,
+          firm_objectness: 0.5}
 task: {pick_retries: 1, pressure_threshold_kpa: -30.0, seal_timeout_s: 1.0}
 bus: {enabled: true, mode: peer, listen: [tcp/127.0.0.1:7557], multicast_scouting: false}
 ```
@@ -47,6 +48,10 @@ class DialogueConfig:
     # box at least this (or at least the best candidate's score, where that is lower):
     # demoted second boxes and half boxes may still be chosen, but are not asked about.
     ask_objectness: float = 0.8
+    # A best candidate whose box the detector scored under this gives way to a box scored
+    # at least this that overlaps it by half or more and scores within the object margin:
+    # a sure box over a half box or second box the grounder puts a hair above it. 0: off.
+    firm_objectness: float = 0.5
     answer_timeout_s: float = 60.0  # how long `serve` waits for a reply on the bus
 
 
@@ -70,7 +75,8 @@ class Config:
 
 
 _TOP_KEYS = {"robot_id", "plugins", "dialogue", "task", "bus"}
-_FRACTIONS = {"ask_objectness"}  # settings that compare with a detector's score in [0, 1]
+# settings that compare with a detector's score in [0, 1]
+_FRACTIONS = {"ask_objectness", "firm_objectness"}
 _TYPE_WORDS = {int: "an integer", float: "a number", bool: "true or false", str: "a string"}
 
 

@@ -37,7 +37,7 @@ from orchestrator.types import (
     Scenario,
 )
 from plugins.detector.ssd.metrics import average_precision
-from states.ground import asked_about, candidates
+from states.ground import asked_about, candidates, firm_first
 from training.generate import image_boxes
 from training.instructions import MIN_VISIBLE_PX_512
 
@@ -245,13 +245,18 @@ def evaluate_instruction(plugins: Plugins, seen: Observation, spec: InstructionS
         scores = list(grounding.object_scores)
         if not scores:
             return []
-        return asked_about(candidates(scores, dialogue.object_margin), seen.detections,
-                           dialogue.ask_objectness)
+        return asked_about(firm(candidates(scores, dialogue.object_margin), scores),
+                           seen.detections, dialogue.ask_objectness)
+
+    def firm(objects: list[int], scores: list[float]) -> list[int]:
+        return firm_first(objects, scores, seen.detections, dialogue.object_margin,
+                          dialogue.firm_objectness)
 
     frame = retaken(seen.frame)  # this instruction's own look; its clarifications share it
     grounding, ground_ms = ground(plugins, frame, seen.detections, [spec.text])
     scores = list(grounding.object_scores)
-    ranked = candidates(scores, math.inf) if scores else []  # every detection, best first
+    # every detection, best first (a sure box before a weak one on its spot, as chosen)
+    ranked = firm(candidates(scores, math.inf), scores) if scores else []
     chosen = shortlist(grounding)
     iou = overlap(ranked[0]) if ranked else 0.0
     correct = iou >= IOU_RIGHT
@@ -438,6 +443,7 @@ def format_tables(result: EvalResult) -> str:
         f"saypick eval: {n} instructions in {scenes}; detector {p['detector']}, grounder "
         f"{p['grounder']}; margins object {d.object_margin:g}, box {d.box_margin:g}; "
         f"asks about boxes scored >= {d.ask_objectness:g}; "
+        f"prefers boxes scored >= {d.firm_objectness:g} on one spot; "
         f"at most {d.max_clarifications} clarifications",
         "",
         f"{'':<40}{'ours':>8}{'paper':>8}{'n':>9}",

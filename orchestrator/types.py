@@ -150,12 +150,21 @@ class BBox:
     def center(self) -> tuple[float, float]:
         return (self.x + self.w / 2.0, self.y + self.h / 2.0)
 
-    def iou(self, other: BBox) -> float:
+    def intersection(self, other: BBox) -> float:
         ix = max(0.0, min(self.x + self.w, other.x + other.w) - max(self.x, other.x))
         iy = max(0.0, min(self.y + self.h, other.y + other.h) - max(self.y, other.y))
-        inter = ix * iy
+        return ix * iy
+
+    def iou(self, other: BBox) -> float:
+        inter = self.intersection(other)
         union = self.w * self.h + other.w * other.h - inter
         return inter / union if union > 0 else 0.0
+
+    def cover(self, other: BBox) -> float:
+        """How much of the smaller of the two boxes the other covers (0 to 1): a half
+        box on an object covers itself wholly within the object's box."""
+        smaller = min(self.w * self.h, other.w * other.h)
+        return self.intersection(other) / smaller if smaller > 0 else 0.0
 
     def as_list(self) -> list[float]:
         return [round(self.x, 1), round(self.y, 1), round(self.w, 1), round(self.h, 1)]

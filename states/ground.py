@@ -2,7 +2,9 @@
 
 Candidates scoring within a margin of the best are indistinguishable (the paper's rule),
 so more than one of them means asking, unless the others' boxes are ones the detector
-itself doubts (`dialogue.ask_objectness`).
+itself doubts (`dialogue.ask_objectness`). Among boxes on one spot that the grounder
+cannot tell apart, the one the detector is sure of goes first
+(`dialogue.firm_objectness`).
 """
 
 from __future__ import annotations
@@ -43,7 +45,10 @@ def run(ctx: TaskContext) -> Outcome:
         )
     ctx.grounding = grounding
     margins = ctx.config.dialogue
-    objects = asked_about(candidates(list(grounding.object_scores), margins.object_margin),
+    scores = list(grounding.object_scores)
+    objects = asked_about(firm_first(candidates(scores, margins.object_margin), scores,
+                                     ctx.detections, margins.object_margin,
+                                     margins.firm_objectness),
                           ctx.detections, margins.ask_objectness)
     box_scores = [grounding.destination_scores.get(code, float("-inf")) for code in BOX_CODES]
     boxes = [BOX_CODES[i] for i in candidates(box_scores, margins.box_margin)]
@@ -70,6 +75,29 @@ def candidates(scores: list[float], margin: float) -> list[int]:
     best = max(scores)
     order = sorted(range(len(scores)), key=lambda i: -scores[i])
     return [i for i in order if scores[i] >= best - margin]
+
+
+FIRM_OVERLAP = 0.5  # of the smaller box: a half box, or a second box on the same object
+
+
+def firm_first(objects: list[int], scores: list[float], detections: list[Detection],
+               margin: float, firm: float, overlap: float = FIRM_OVERLAP) -> list[int]:
+    """`objects` (best first), with a sure box put first where the best is a weak one: a
+    box the detector scored at least `firm`, scoring within `margin` of a best box it
+    scored under `firm`, that covers at least `overlap` of the smaller of the two.
+    The demoting NMS keeps half boxes and second boxes so that a pile's objects can be
+    chosen, and the grounder scores them much as the object under them; where it cannot
+    tell the two apart, the box the detector is sure of is the better one to pick by."""
+    if firm <= 0 or len(objects) < 2 or detections[objects[0]].score >= firm:
+        return list(objects)
+    best = objects[0]
+    for other in objects[1:]:
+        if scores[other] < scores[best] - margin:
+            break
+        if detections[other].score >= firm and \
+                detections[best].box.cover(detections[other].box) >= overlap:
+            return [other] + [i for i in objects if i != other]
+    return list(objects)
 
 
 def asked_about(objects: list[int], detections: list[Detection], floor: float) -> list[int]:

@@ -156,6 +156,10 @@ def test_bad_options_name_the_plugin(tmp_path: Path) -> None:
             lambda r: r["dialogue"].update(ask_objectness=80),
             "'dialogue.ask_objectness' is an objectness, from 0 to 1, not 80.0",
         ),
+        (
+            lambda r: r["dialogue"].update(firm_objectness=-0.5),
+            "'dialogue.firm_objectness' must not be negative",
+        ),
         (lambda r: r.update(robot_id="my robot"), "'robot_id' must match"),
     ],
 )

@@ -98,3 +98,22 @@ def test_the_robot_asks_about_look_alikes_not_about_boxes_its_detector_doubts() 
     # a detector whose scores never reach the floor (another plugin's scale) still asks
     assert asked_about([0, 1], boxes(0.5, 0.5), 0.8) == [0, 1]
     assert asked_about([0, 1], boxes(0.99, 0.3), 0.0) == [0, 1]  # 0: every candidate
+
+
+def test_a_sure_box_goes_first_over_a_half_box_the_grounder_scores_a_hair_above_it() -> None:
+    from orchestrator.types import BBox, Detection
+    from states.ground import firm_first
+
+    half = Detection(BBox(0.0, 0.0, 20.0, 40.0), 0.3)  # the top half of the object below
+    whole = Detection(BBox(0.0, 0.0, 20.0, 80.0), 0.95)
+    elsewhere = Detection(BBox(100.0, 0.0, 20.0, 80.0), 0.95)
+    detections = [half, whole, elsewhere]
+    # the half box leads by less than the margin: the whole box is chosen instead
+    assert firm_first([0, 1, 2], [0.40, 0.37, 0.36], detections, 0.05, 0.5) == [1, 0, 2]
+    # a lead beyond the margin is the grounder's to keep
+    assert firm_first([0, 1, 2], [0.40, 0.30, 0.20], detections, 0.05, 0.5) == [0, 1, 2]
+    # a sure box on another spot is a look-alike to ask about, not the same object
+    assert firm_first([0, 2, 1], [0.40, 0.30, 0.37], detections, 0.05, 0.5) == [0, 2, 1]
+    # a sure best box stays first; 0 turns the rule off
+    assert firm_first([1, 0], [0.40, 0.39, 0.1], detections, 0.05, 0.5) == [1, 0]
+    assert firm_first([0, 1], [0.40, 0.37, 0.1], detections, 0.05, 0.0) == [0, 1]
