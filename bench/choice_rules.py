@@ -102,7 +102,8 @@ def figures(seen: list[Seen], margin: float, floor: float, firm: Firm | None = N
                 if len(showing) == 1:
                     break
         clarified += after
-    return 100 * top1 / unique, 100 * top2 / unique, 100 * clarified / len(seen)
+    return (100 * top1 / max(1, unique), 100 * top2 / max(1, unique),
+            100 * clarified / max(1, len(seen)))
 
 
 def gather(paths: list[str], config_path: str | None
@@ -150,6 +151,9 @@ def main() -> int:
         print(f"choice_rules: {exc}", file=sys.stderr)
         return 2
     seen = [s for s in seen if len(s.scores)]
+    if not seen:
+        print("choice_rules: no instruction with a detection to choose from", file=sys.stderr)
+        return 2
     print(f"{len(seen)} instructions; unique top-1 / top-2 / with clarification")
     def row(name: str, figs: tuple[float, float, float]) -> None:
         print(f"{name:20s} {figs[0]:5.1f} / {figs[1]:5.1f} / {figs[2]:5.1f}")
