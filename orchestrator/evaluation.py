@@ -37,7 +37,7 @@ from orchestrator.types import (
     Scenario,
 )
 from plugins.detector.ssd.metrics import average_precision
-from states.ground import asked_about, candidates, firm_first
+from states.ground import ranking, shortlist
 from training.generate import image_boxes
 from training.instructions import MIN_VISIBLE_PX_512
 
@@ -241,23 +241,15 @@ def evaluate_instruction(plugins: Plugins, seen: Observation, spec: InstructionS
     def overlap(index: int) -> float:
         return seen.detections[index].box.iou(target) if target is not None else 0.0
 
-    def shortlist(grounding: Grounding) -> list[int]:
+    def asked(grounding: Grounding) -> list[int]:
         scores = list(grounding.object_scores)
-        if not scores:
-            return []
-        return asked_about(firm(candidates(scores, dialogue.object_margin), scores),
-                           seen.detections, dialogue.ask_objectness)
-
-    def firm(objects: list[int], scores: list[float]) -> list[int]:
-        return firm_first(objects, scores, seen.detections, dialogue.object_margin,
-                          dialogue.firm_objectness)
+        return shortlist(scores, seen.detections, dialogue) if scores else []
 
     frame = retaken(seen.frame)  # this instruction's own look; its clarifications share it
     grounding, ground_ms = ground(plugins, frame, seen.detections, [spec.text])
     scores = list(grounding.object_scores)
-    # every detection, best first (a sure box before a weak one on its spot, as chosen)
-    ranked = firm(candidates(scores, math.inf), scores) if scores else []
-    chosen = shortlist(grounding)
+    ranked = ranking(scores, seen.detections, dialogue) if scores else []
+    chosen = asked(grounding)
     iou = overlap(ranked[0]) if ranked else 0.0
     correct = iou >= IOU_RIGHT
     ambiguous = len(chosen) > 1
@@ -272,7 +264,7 @@ def evaluate_instruction(plugins: Plugins, seen: Observation, spec: InstructionS
         for reply in replies:
             sentences.append(reply)
             again, _ = ground(plugins, frame, seen.detections, sentences)
-            still = shortlist(again)
+            still = asked(again)
             correct_after = overlap(still[0]) >= IOU_RIGHT
             if len(still) == 1:
                 break

@@ -9,8 +9,10 @@ cannot tell apart, the one the detector is sure of goes first
 
 from __future__ import annotations
 
+import math
 import time
 
+from orchestrator.config import DialogueConfig
 from orchestrator.context import Outcome, TaskContext
 from orchestrator.types import BOX_CODES, BOX_NAMES, Detection
 
@@ -45,11 +47,7 @@ def run(ctx: TaskContext) -> Outcome:
         )
     ctx.grounding = grounding
     margins = ctx.config.dialogue
-    scores = list(grounding.object_scores)
-    objects = asked_about(firm_first(candidates(scores, margins.object_margin), scores,
-                                     ctx.detections, margins.object_margin,
-                                     margins.firm_objectness),
-                          ctx.detections, margins.ask_objectness)
+    objects = shortlist(list(grounding.object_scores), ctx.detections, margins)
     box_scores = [grounding.destination_scores.get(code, float("-inf")) for code in BOX_CODES]
     boxes = [BOX_CODES[i] for i in candidates(box_scores, margins.box_margin)]
     ctx.target_index = objects[0]
@@ -75,6 +73,23 @@ def candidates(scores: list[float], margin: float) -> list[int]:
     best = max(scores)
     order = sorted(range(len(scores)), key=lambda i: -scores[i])
     return [i for i in order if scores[i] >= best - margin]
+
+
+def ranking(scores: list[float], detections: list[Detection],
+            dialogue: DialogueConfig) -> list[int]:
+    """Every detection, in the order the robot would choose it: best score first, with a
+    sure box before a weak one on its spot (`firm_first`)."""
+    return firm_first(candidates(scores, math.inf), scores, detections,
+                      dialogue.object_margin, dialogue.firm_objectness)
+
+
+def shortlist(scores: list[float], detections: list[Detection],
+              dialogue: DialogueConfig) -> list[int]:
+    """The candidates the robot would ask about, its choice first (one: no question)."""
+    near = candidates(scores, dialogue.object_margin)
+    return asked_about(firm_first(near, scores, detections, dialogue.object_margin,
+                                  dialogue.firm_objectness),
+                       detections, dialogue.ask_objectness)
 
 
 FIRM_OVERLAP = 0.5  # of the smaller box: a half box, or a second box on the same object
