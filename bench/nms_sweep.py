@@ -1,0 +1,123 @@
+"""The detector's AP50 under other NMS settings, from one reading of each scene.
+
+`saypick eval` measures AP50 at the configured NMS only, and a sweep by it costs a full
+evaluation per setting. This builds each scenario's scene once, reads the network once,
+keeps every box the plugin's ranking could hold before NMS (objectness at least its
+floor, the network's best 400), and then ranks them by the plugin's own demoting NMS
+(`demoting_nms`) at every pair of settings, scoring each ranking as `saypick eval` does:
+the same ground-truth boxes, the same slivers ignored, the same 300 boxes at most.
+
+    python bench/nms_sweep.py SCENARIO... [--demote 0.45 0.5 0.55] [--drop 0.6 0.65 0.7]
+
+Prints AP50 and boxes per scene for every `nms_iou` (demote) / `nms_drop_iou` (drop)
+pair, the configured pair marked (docs/detector.md, "Demoted, not dropped").
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from orchestrator.app import build_plugins  # noqa: E402
+from orchestrator.errors import SaypickError  # noqa: E402
+from orchestrator.evaluation import (  # noqa: E402
+    EVAL_KINDS,
+    IOU_RIGHT,
+    eval_config,
+    load_scenarios,
+    observe,
+)
+from orchestrator.progress import ProgressBar  # noqa: E402
+from plugins.detector.ssd import OPTION_DEFAULTS, RANK_FLOOR, RANK_LIMIT  # noqa: E402
+from plugins.detector.ssd.detect import LoadedDetector  # noqa: E402
+from plugins.detector.ssd.metrics import average_precision  # noqa: E402
+from plugins.detector.ssd.model import demoting_nms  # noqa: E402
+
+Frame = tuple[torch.Tensor, torch.Tensor, list, list]  # xyxy boxes, scores, truth, slivers
+
+
+def read_scenes(files: list[str], config_path: str | None, checkpoint: str) -> list[Frame]:
+    """Every scene's boxes before NMS, with the truth `saypick eval` scores AP50 by."""
+    scenarios = load_scenarios(files)
+    config = eval_config(config_path)
+    detector = LoadedDetector.from_checkpoint(checkpoint)
+    plugins = build_plugins(config, None, kinds=EVAL_KINDS)
+    bar = ProgressBar(len(scenarios), "reading", unit="scene")
+    frames: list[Frame] = []
+    try:
+        for done, scenario in enumerate(scenarios, start=1):
+            seen = observe(plugins, scenario)
+            truth, slivers = seen.detection_truth()
+            # overlaps never above 1: nothing demoted or dropped, the network's ranking
+            found = detector.detect(seen.frame.rgb, RANK_FLOOR, 1.0, 10**6,
+                                    depth=seen.frame.depth, drop_iou=1.0)
+            boxes = torch.tensor([[x, y, x + w, y + h] for (x, y, w, h), _ in found],
+                                 dtype=torch.float32).reshape(-1, 4)
+            scores = torch.tensor([score for _, score in found], dtype=torch.float32)
+            frames.append((boxes, scores, truth, slivers))
+            bar.update(done)
+    finally:
+        plugins.close()
+        bar.finish()
+    return frames
+
+
+def ap50(frames: list[Frame], demote: float, drop: float) -> tuple[float, float]:
+    """AP50 and boxes per scene with the demoting NMS at (demote, drop)."""
+    ranked, truths, ignored = [], [], []
+    for boxes, scores, truth, slivers in frames:
+        kept, kept_scores = demoting_nms(boxes, scores, demote, drop, RANK_FLOOR)
+        kept, kept_scores = kept[:RANK_LIMIT], kept_scores[:RANK_LIMIT]
+        xywh = [[x0, y0, x1 - x0, y1 - y0] for x0, y0, x1, y1 in boxes[kept].tolist()]
+        ranked.append(list(zip(xywh, kept_scores.tolist(), strict=True)))
+        truths.append(truth)
+        ignored.append(slivers)
+    per_scene = sum(len(r) for r in ranked) / max(len(ranked), 1)
+    return average_precision(ranked, truths, IOU_RIGHT, ignored=ignored), per_scene
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("scenarios", nargs="+", help="scenario files or folders")
+    parser.add_argument("--config", help="configuration file (default: the shipped one); "
+                                         "its robot builds the scenes")
+    parser.add_argument("--checkpoint", default=OPTION_DEFAULTS["checkpoint"],
+                        help="detector weights (default: %(default)s)")
+    parser.add_argument("--demote", type=float, nargs="+", default=[0.45, 0.5, 0.55],
+                        help="nms_iou values (default: %(default)s)")
+    parser.add_argument("--drop", type=float, nargs="+",
+                        default=[0.55, 0.6, 0.65, 0.7, 0.75],
+                        help="nms_drop_iou values (default: %(default)s)")
+    args = parser.parse_args()
+    for name in ("demote", "drop"):
+        bad = [v for v in getattr(args, name) if not 0.0 <= v <= 1.0]
+        if bad:
+            print(f"nms_sweep: --{name} {bad[0]:g}: an overlap is between 0 and 1",
+                  file=sys.stderr)
+            return 2
+    try:
+        frames = read_scenes(args.scenarios, args.config, args.checkpoint)
+    except (OSError, ValueError, SaypickError) as exc:
+        print(f"nms_sweep: {exc}", file=sys.stderr)
+        return 2
+    objects = sum(len(truth) for _, _, truth, _ in frames)
+    print(f"AP50 over {objects} objects in {len(frames)} scenes; {args.checkpoint}")
+    print(f"{'nms_iou':>8} {'nms_drop_iou':>13} {'AP50':>7} {'boxes/scene':>12}")
+    shipped = (OPTION_DEFAULTS["nms_iou"], OPTION_DEFAULTS["nms_drop_iou"])
+    for demote in args.demote:
+        for drop in args.drop:
+            if drop < demote:
+                continue  # the plugin refuses it: a box is demoted before it is dropped
+            ap, per_scene = ap50(frames, demote, drop)
+            mark = "  (default)" if (demote, drop) == shipped else ""
+            print(f"{demote:8.2f} {drop:13.2f} {100 * ap:6.2f}% {per_scene:12.1f}{mark}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
