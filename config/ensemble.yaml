@@ -13,6 +13,7 @@ plugins:
     name: listener
     options:
       checkpoint: [models/grounder-d.pt, models/grounder-b.pt, models/grounder-c.pt]
+      shifted_views: false   # five crops each for three listeners: past the time budget
   planner: ompl
   robot: pybullet
   feedback: console

@@ -5,6 +5,7 @@ up, and misuse is a clear error."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +21,12 @@ from plugins.grounder.listener import ListenerGrounder
 from plugins.grounder.listener.colours import colour_alias
 from plugins.grounder.listener.distill import Teachers, ranking_loss
 from plugins.grounder.listener.inference import LoadedListener, first_reading
-from plugins.grounder.listener.model import CHECKPOINT_FORMAT, Listener, ListenerConfig
+from plugins.grounder.listener.model import (
+    CHECKPOINT_FORMAT,
+    Listener,
+    ListenerConfig,
+    collate,
+)
 from plugins.grounder.listener.neighbours import WordNeighbours, one_edit_apart
 from plugins.grounder.listener.ranks import REPLY_LEAD
 from plugins.grounder.listener.text import (
@@ -412,12 +418,42 @@ def test_the_loaded_listener_folds_its_batch_norms_without_changing_a_score(
     data = read_checkpoint(SHIPPED, "listener", CHECKPOINT_FORMAT)
     network = Listener(ListenerConfig(**data["config"]))
     network.load_state_dict(data["model"])
-    plain = LoadedListener(network.eval(), member.vocab, member.meta)
+    plain = LoadedListener(network.eval(), member.vocab, member.meta,
+                           shifted_views=member.shifted_views)
     boxes = [d.box.as_list() for d in detections]
     folded = member.ground(["the red thing"], frame.rgb, frame.depth, boxes)
     unfolded = plain.ground(["the red thing"], frame.rgb, frame.depth, boxes)
     assert np.allclose(folded[0], unfolded[0], atol=1e-5)
     assert np.allclose(folded[1], unfolded[1], atol=1e-5)
+
+
+def test_shifted_views_give_each_candidate_the_mean_of_its_vectors_from_every_crop(
+        shipped: ListenerGrounder, generated_scenes: Path) -> None:
+    from plugins.grounder.listener.inference import VIEW_SHIFTS, FrameReading
+
+    frame, detections, _ = _frame_and_boxes(generated_scenes)
+    model = shipped.listener.members[0].model
+    boxes = [d.box.as_list() for d in detections]
+    read = FrameReading(frame.rgb, frame.depth, boxes)
+    views = read.shifted_views(model.config.crop)
+    assert views.shape[:3] == (len(VIEW_SHIFTS), 1, len(boxes))
+    batch = collate([read.features(model.config.crop)])
+    with torch.no_grad():
+        alone, relations = model.objects(batch)
+        each = [alone] + [model.objects(replace(batch, crops=view))[0] for view in views]
+        together, same_relations = model.objects(batch, views)
+    assert torch.allclose(together, torch.stack(each).mean(0), atol=1e-5)
+    assert torch.equal(relations, same_relations)  # relations read boxes, not crops
+    assert not torch.allclose(together, alone, atol=1e-3)  # the other looks do move it
+    # the plugin reads them by default; switched off, the crops as in training
+    once = ListenerGrounder({"shifted_views": False})
+    assert shipped.listener.members[0].shifted_views
+    assert not once.listener.members[0].shifted_views
+    a = shipped.grounder_ground(sentences=["the red thing"], frame=frame, detections=detections)
+    b = once.grounder_ground(sentences=["the red thing"], frame=frame, detections=detections)
+    assert a.object_scores != b.object_scores and all(np.isfinite(a.object_scores))
+    with pytest.raises(ValueError, match="shifted_views"):
+        ListenerGrounder({"shifted_views": "yes"})
 
 
 def test_grounding_the_same_frame_again_gives_what_a_fresh_frame_gives(
@@ -446,7 +482,9 @@ def test_listeners_given_as_a_list_score_as_the_mean_of_each_alone(
     config = load_config(ROOT / "config" / "ensemble.yaml")
     paths = config.plugins["grounder"].options["checkpoint"]
     assert len(paths) == 3
-    alone = [ListenerGrounder({"checkpoint": path}) for path in paths]
+    # each read as the config reads them (one crop per candidate)
+    options = {"shifted_views": config.plugins["grounder"].options["shifted_views"]}
+    alone = [ListenerGrounder({"checkpoint": path, **options}) for path in paths]
     # as the config selects them: one reading of the frame shared by all three
     ensemble = build_plugins(config, kinds=("grounder",)).grounder
 
@@ -509,9 +547,10 @@ def test_teachers_read_a_training_batch_as_the_plugin_reads_the_frame(
     frame, detections, record = _frame_and_boxes(generated_scenes)
     assert record["name"] == scenes[0].name
     assert int(batch.scenes.mask[0].sum()) == len(detections)
-    # the network's reading: ranks and relations read outside it are not what is taught
+    # the network's reading: ranks, relations and shifted crops, read outside it, are not
+    # what is taught
     ensemble = ListenerGrounder({"checkpoint": paths, "read_ranks": False,
-                                 "read_relations": False})
+                                 "read_relations": False, "shifted_views": False})
     for j, text in enumerate(batch.texts[0]):
         alone = ensemble.grounder_ground(sentences=[text], frame=frame, detections=detections)
         n = len(alone.object_scores)

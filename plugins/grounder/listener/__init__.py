@@ -38,6 +38,11 @@ above 0.5), the product over all sentences. Options:
   the network's own reading (`relations.py`): each member's score loses what its place
   falls short of the best-placed member's, so where the two readings end close the
   robot asks. Default true.
+* `shifted_views` — also read each candidate's crop with its box shifted by 5% of its
+  width or height, left, right, up and down, and take the mean of the five vectors
+  (`inference.VIEW_SHIFTS`): the choice depends less on where the detector happened to
+  put the box (docs/grounder.md, "Shifted crops"), for about 15 ms more grounding per
+  frame on a 2-core CPU. Default true; false reads each crop once, as in training.
 * `drop_hesitations` — leave hesitation sounds ("uh", "um", "er", "hmm") and "you know"
   out of every sentence, and keep a small word said twice in a row ("the the") once, as
   spoken instructions carry them and the typed ones the listener learnt from do not
@@ -59,6 +64,7 @@ from plugins.grounder.listener.neighbours import DEFAULT_SIMILARITY
 OPTION_DEFAULTS: dict[str, Any] = {"checkpoint": "models/grounder.pt", "colour_names": True,
                                    "word_neighbours": True, "drop_hesitations": True,
                                    "read_ranks": True, "read_relations": True,
+                                   "shifted_views": True,
                                    "neighbour_similarity": DEFAULT_SIMILARITY}
 TRAIN_HINT = ("saypick train grounder --data data --out models/grounder.pt "
               "(after `saypick data generate --split train` and `--split val`)")
@@ -76,6 +82,7 @@ class ListenerGrounder:
         drop_hesitations = flag_option(owner, options, OPTION_DEFAULTS, "drop_hesitations")
         read_ranks = flag_option(owner, options, OPTION_DEFAULTS, "read_ranks")
         read_relations = flag_option(owner, options, OPTION_DEFAULTS, "read_relations")
+        shifted_views = flag_option(owner, options, OPTION_DEFAULTS, "shifted_views")
         similarity: float | None = number_option(owner, options, OPTION_DEFAULTS,
                                                  "neighbour_similarity", 0.0, 1.0)
         if not flag_option(owner, options, OPTION_DEFAULTS, "word_neighbours"):
@@ -108,7 +115,8 @@ class ListenerGrounder:
         for path in self.checkpoints:
             try:
                 members.append(LoadedListener.from_checkpoint(path, colour_names, similarity,
-                                                              read_ranks, read_relations))
+                                                              read_ranks, read_relations,
+                                                              shifted_views))
             except (OSError, RuntimeError, KeyError, ValueError) as exc:
                 raise ValueError(f"{owner}: cannot load {path}: {exc}") from exc
         self.listener = ListenerEnsemble(members)

@@ -42,6 +42,11 @@ SURE_DESTINATION = 0.5  # below this the instruction's own box guess yields to t
 # score: each member loses twice its fit's shortfall from the best-fitting member's
 # (measured against 1.0 and the rank's way of leading, docs/grounder.md)
 RELATION_WEIGHT = 2.0
+# Other looks at each candidate: its box shifted by this share of its width or height,
+# left, right, up and down. Training jitters boxes about as much (train.jitter_boxes), so
+# each look is one the network knows; the mean vector depends less on where the detector
+# happened to put the box (docs/grounder.md, "Shifted crops").
+VIEW_SHIFTS = ((0.05, 0.0), (-0.05, 0.0), (0.0, 0.05), (0.0, -0.05))
 
 
 def first_reading(readers: list[Callable[[str], str | None]]) -> Callable[[str], str | None]:
@@ -89,6 +94,7 @@ class FrameReading:
         self.boxes = np.asarray(boxes, np.float32)
         self._heights: np.ndarray | None = None
         self._by_crop: dict[int, SceneFeatures] = {}
+        self._views: dict[int, torch.Tensor] = {}
 
     @property
     def heights(self) -> np.ndarray:
@@ -106,6 +112,16 @@ class FrameReading:
                                                                  self.boxes, crop))
         return self._by_crop[crop]
 
+    def shifted_views(self, crop: int) -> torch.Tensor:
+        """(V, 1, N, 4, crop, crop): each box's crop again with the box moved by each of
+        VIEW_SHIFTS, all cut in one pass."""
+        if crop not in self._views:
+            x, y, w, h = self.boxes.T
+            moved = [np.column_stack([x + dx * w, y + dy * h, w, h]) for dx, dy in VIEW_SHIFTS]
+            cut = crops(self.rgb, self.heights, np.concatenate(moved).astype(np.float32), crop)
+            self._views[crop] = cut.reshape(len(VIEW_SHIFTS), 1, len(self.boxes), *cut.shape[1:])
+        return self._views[crop]
+
 
 @dataclass
 class LoadedListener:
@@ -118,6 +134,8 @@ class LoadedListener:
     read_ranks: bool = True
     # read "the can next to the mug" as the can beside what "the mug" fits (relations.py)
     read_relations: bool = True
+    # read each candidate's crop at VIEW_SHIFTS too, and average the vectors
+    shifted_views: bool = False
     # The last frame's candidate features and vectors: a clarification grounds the same
     # frame and boxes again with one more sentence, and these are most of the cost.
     _seen: _Seen | None = field(default=None, repr=False)
@@ -125,15 +143,16 @@ class LoadedListener:
     @classmethod
     def from_checkpoint(cls, path: str | Path, colour_names: bool = True,
                         neighbour_similarity: float | None = None,
-                        read_ranks: bool = True, read_relations: bool = True
-                        ) -> LoadedListener:
+                        read_ranks: bool = True, read_relations: bool = True,
+                        shifted_views: bool = False) -> LoadedListener:
         """`colour_names`: read a colour name it never learnt as its palette colour's
         word (colours.py); `neighbour_similarity`: read another word it never learnt as
         the learnt word nearest in meaning, when at least this close (neighbours.py);
         `read_ranks`: read an ordinal as a rank along a side (ranks.py);
         `read_relations`: read a relation to a neighbour as the group member beside what
-        the neighbour's words fit (relations.py). The plugin does all of these by default;
-        with none, sentences are read exactly as in training."""
+        the neighbour's words fit (relations.py); `shifted_views`: read each candidate's
+        crop at VIEW_SHIFTS too and average its vectors. The plugin does all of these by
+        default; with none, sentences and crops are read exactly as in training."""
         data = read_checkpoint(path, "listener", CHECKPOINT_FORMAT)
         model = Listener(ListenerConfig(**data["config"]))
         model.load_state_dict(data["model"])
@@ -145,7 +164,7 @@ class LoadedListener:
         if neighbour_similarity is not None:
             readers.append(WordNeighbours(data["vocab"], neighbour_similarity))
         vocab = Vocabulary(data["vocab"], aliases=first_reading(readers) if readers else None)
-        return cls(model, vocab, meta, encoder, read_ranks, read_relations)
+        return cls(model, vocab, meta, encoder, read_ranks, read_relations, shifted_views)
 
     def ground(self, sentences: list[str], rgb: np.ndarray, depth: np.ndarray,
                boxes: list[list[float]]) -> tuple[list[float], list[float]]:
@@ -190,8 +209,9 @@ class LoadedListener:
             return seen
         features = read.features(self.model.config.crop)
         batch = collate([features])
+        views = read.shifted_views(self.model.config.crop) if self.shifted_views else None
         seen = _Seen(read.rgb, read.depth, read.boxes, features, batch,
-                     self.model.objects(batch))
+                     self.model.objects(batch, views))
         self._seen = seen
         return seen
 

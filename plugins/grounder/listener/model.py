@@ -205,13 +205,20 @@ class Listener(nn.Module):
         self.destination_text = TextEncoder(config, heads=1)
         self.destination = nn.Sequential(nn.Linear(t + 4, d), nn.ReLU(), nn.Linear(d, 4))
 
-    def objects(self, scenes: SceneBatch) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per candidate vectors (B, N, d) and relation codes (B, N, N, r)."""
+    def objects(self, scenes: SceneBatch, other_views: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per candidate vectors (B, N, d) and relation codes (B, N, N, r). With
+        `other_views` (V, B, N, C, S, S), more crops of each candidate (the box shifted a
+        little), a candidate's vector is the mean of its vectors from every crop."""
         b, n = scenes.mask.shape
-        visual = self.cnn(scenes.crops.reshape(b * n, *scenes.crops.shape[2:])).reshape(b, n, -1)
-        vectors = self.object(torch.cat([visual, self.geometry(scenes.geometry),
-                                         scenes.pooled], -1))
-        return vectors, self.relation(scenes.pairs)
+        crops = scenes.crops[None]
+        if other_views is not None:
+            crops = torch.cat([crops, other_views.to(crops.dtype)])
+        views = crops.shape[0]
+        visual = self.cnn(crops.reshape(views * b * n, *crops.shape[3:])).reshape(views, b, n, -1)
+        rest = torch.cat([self.geometry(scenes.geometry), scenes.pooled], -1)
+        vectors = self.object(torch.cat([visual, rest.expand(views, -1, -1, -1)], -1))
+        return vectors.mean(0), self.relation(scenes.pairs)
 
     def scores(self, scenes: SceneBatch, ids: torch.Tensor, grams: torch.Tensor,
                encoded: tuple[torch.Tensor, torch.Tensor] | None = None,
