@@ -435,7 +435,7 @@ def test_shifted_views_give_each_candidate_the_mean_of_its_vectors_from_every_cr
     model = shipped.listener.members[0].model
     boxes = [d.box.as_list() for d in detections]
     read = FrameReading(frame.rgb, frame.depth, boxes)
-    views = read.shifted_views(model.config.crop)
+    views = read.shifted_crops(model.config.crop)
     assert views.shape[:3] == (len(VIEW_SHIFTS), 1, len(boxes))
     batch = collate([read.features(model.config.crop)])
     with torch.no_grad():

@@ -112,7 +112,7 @@ class FrameReading:
                                                                  self.boxes, crop))
         return self._by_crop[crop]
 
-    def shifted_views(self, crop: int) -> torch.Tensor:
+    def shifted_crops(self, crop: int) -> torch.Tensor:
         """(V, 1, N, 4, crop, crop): each box's crop again with the box moved by each of
         VIEW_SHIFTS, all cut in one pass."""
         if crop not in self._views:
@@ -209,7 +209,7 @@ class LoadedListener:
             return seen
         features = read.features(self.model.config.crop)
         batch = collate([features])
-        views = read.shifted_views(self.model.config.crop) if self.shifted_views else None
+        views = read.shifted_crops(self.model.config.crop) if self.shifted_views else None
         seen = _Seen(read.rgb, read.depth, read.boxes, features, batch,
                      self.model.objects(batch, views))
         self._seen = seen
