@@ -26,11 +26,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from orchestrator.app import build_plugins  # noqa: E402
 from orchestrator.errors import SaypickError  # noqa: E402
 from orchestrator.evaluation import (  # noqa: E402
-    EVAL_KINDS,
     IOU_RIGHT,
+    capture,
+    detection_truth,
     eval_config,
+    frame_truth,
     load_scenarios,
-    observe,
 )
 from orchestrator.progress import ProgressBar  # noqa: E402
 from plugins.detector.ssd import OPTION_DEFAULTS, RANK_FLOOR, RANK_LIMIT  # noqa: E402
@@ -42,20 +43,21 @@ Frame = tuple[torch.Tensor, torch.Tensor, list, list]  # xyxy boxes, scores, tru
 
 
 def read_scenes(files: list[str], config_path: str | None, checkpoint: str) -> list[Frame]:
-    """Every scene's boxes before NMS, with the truth `saypick eval` scores AP50 by."""
+    """Every scene's boxes before NMS, with the truth `saypick eval` scores AP50 by. Only
+    the robot is built (to make the scenes): the network is read here, once per scene."""
     scenarios = load_scenarios(files)
     config = eval_config(config_path)
     detector = LoadedDetector.from_checkpoint(checkpoint)
-    plugins = build_plugins(config, None, kinds=EVAL_KINDS)
+    plugins = build_plugins(config, None, kinds=("robot",))
     bar = ProgressBar(len(scenarios), "reading", unit="scene")
     frames: list[Frame] = []
     try:
         for done, scenario in enumerate(scenarios, start=1):
-            seen = observe(plugins, scenario)
-            truth, slivers = seen.detection_truth()
+            frame = capture(plugins, scenario)
+            truth, slivers = detection_truth(frame, frame_truth(frame))
             # overlaps never above 1: nothing demoted or dropped, the network's ranking
-            found = detector.detect(seen.frame.rgb, RANK_FLOOR, 1.0, 10**6,
-                                    depth=seen.frame.depth, drop_iou=1.0)
+            found = detector.detect(frame.rgb, RANK_FLOOR, 1.0, 10**6, depth=frame.depth,
+                                    drop_iou=1.0)
             boxes = torch.tensor([[x, y, x + w, y + h] for (x, y, w, h), _ in found],
                                  dtype=torch.float32).reshape(-1, 4)
             scores = torch.tensor([score for _, score in found], dtype=torch.float32)

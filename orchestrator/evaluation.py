@@ -190,27 +190,35 @@ class Observation:
     # detections where it gives no ranking
     ranking: list[Detection] = field(default_factory=list)
 
-    @property
-    def min_visible_px(self) -> float:
-        """Fewer visible pixels make a sliver: 200 at 512 x 512, scaled with the image."""
-        height, width = self.frame.rgb.shape[:2]
-        return MIN_VISIBLE_PX_512 * width * height / (512 * 512)
-
     def detection_truth(self) -> tuple[list[list[int]], list[list[int]]]:
         """Ground-truth boxes for AP50, and the slivers' boxes, which AP ignores."""
-        objects, slivers = [], []
-        for seen in self.truth.values():
-            if seen["bbox"] is not None:
-                big = seen["visible_px"] >= self.min_visible_px
-                (objects if big else slivers).append(seen["bbox"])
-        return objects, slivers
+        return detection_truth(self.frame, self.truth)
+
+
+def frame_truth(frame: CameraFrame) -> dict[str, dict[str, Any]]:
+    """Each object's box and visible pixels in a captured frame (capture() checked it
+    carries the simulator's truth)."""
+    assert frame.truth is not None
+    return image_boxes(np.asarray(frame.truth.labels), frame.truth.object_ids)
+
+
+def detection_truth(frame: CameraFrame, truth: dict[str, dict[str, Any]]
+                    ) -> tuple[list[list[int]], list[list[int]]]:
+    """Ground-truth boxes for AP50, and the slivers' boxes, which AP ignores: fewer
+    visible pixels than 200 at 512 x 512, scaled with the image."""
+    height, width = frame.rgb.shape[:2]
+    floor = MIN_VISIBLE_PX_512 * width * height / (512 * 512)
+    objects, slivers = [], []
+    for seen in truth.values():
+        if seen["bbox"] is not None:
+            (objects if seen["visible_px"] >= floor else slivers).append(seen["bbox"])
+    return objects, slivers
 
 
 def observe(plugins: Plugins, scenario: Scenario) -> Observation:
     frame = capture(plugins, scenario)
     detections, detect_ms = detect(plugins, frame)
-    assert frame.truth is not None  # capture() checked
-    truth = image_boxes(np.asarray(frame.truth.labels), frame.truth.object_ids)
+    truth = frame_truth(frame)
     ranking = plugins.detector.detector_rank(frame=frame)
     ranking = detections if ranking is None else list(ranking)
     return Observation(scenario, frame, detections, detect_ms, truth, ranking)
