@@ -419,7 +419,8 @@ def test_the_loaded_listener_folds_its_batch_norms_without_changing_a_score(
     network = Listener(ListenerConfig(**data["config"]))
     network.load_state_dict(data["model"])
     plain = LoadedListener(network.eval(), member.vocab, member.meta,
-                           shifted_views=member.shifted_views)
+                           shifted_views=member.shifted_views,
+                           dropped_words=member.dropped_words)
     boxes = [d.box.as_list() for d in detections]
     folded = member.ground(["the red thing"], frame.rgb, frame.depth, boxes)
     unfolded = plain.ground(["the red thing"], frame.rgb, frame.depth, boxes)
@@ -454,6 +455,44 @@ def test_shifted_views_give_each_candidate_the_mean_of_its_vectors_from_every_cr
     assert a.object_scores != b.object_scores and all(np.isfinite(a.object_scores))
     with pytest.raises(ValueError, match="shifted_views"):
         ListenerGrounder({"shifted_views": "yes"})
+
+
+def test_dropped_words_score_each_sentence_as_the_mean_of_its_readings_without_each_word(
+        shipped: ListenerGrounder, generated_scenes: Path) -> None:
+    from plugins.grounder.listener.inference import FrameReading
+    from plugins.grounder.listener.text import UNK
+
+    frame, detections, _ = _frame_and_boxes(generated_scenes)
+    member = shipped.listener.members[0]
+    assert member.dropped_words  # the plugin's default
+    boxes = [d.box.as_list() for d in detections]
+    sentence, short = "put the red rubber duck in the top left box", "red duck"
+    read = FrameReading(frame.rgb, frame.depth, boxes)
+    got = member.read_sentences([sentence, short], [None, None], read).scores
+    # by hand: the sentence as said, then once with each word as training drops it
+    ids, grams = member.vocab.encode([sentence])
+    rows_ids, rows_grams = [ids[0]], [grams[0]]
+    for k in range(int((ids[0] > 0).sum())):
+        dropped_ids, dropped_grams = ids[0].clone(), grams[0].clone()
+        dropped_ids[k], dropped_grams[k] = UNK, 0
+        rows_ids.append(dropped_ids)
+        rows_grams.append(dropped_grams)
+    seen = member._read(read)
+    with torch.no_grad():
+        each = member.model.scores(seen.batch, torch.stack(rows_ids)[None],
+                                   torch.stack(rows_grams)[None], seen.encoded)[0]
+        ids, grams = member.vocab.encode([short])
+        as_said = member.model.scores(seen.batch, ids[None], grams[None], seen.encoded)[0]
+    assert np.allclose(got[0], each.mean(0).numpy(), atol=1e-5)
+    assert not np.allclose(got[0], each[0].numpy(), atol=1e-3)  # the readings do move it
+    assert np.allclose(got[1], as_said[0].numpy(), atol=1e-5)  # two words: read as said
+    # switched off, each sentence is read once, as in training
+    once = ListenerGrounder({"dropped_words": False})
+    assert not once.listener.members[0].dropped_words
+    alone = once.listener.members[0].read_sentences([sentence], [None], read).scores
+    assert np.allclose(alone[0], each[0].numpy(), atol=1e-5)
+    with pytest.raises(ValueError, match="dropped_words"):
+        ListenerGrounder({"dropped_words": 1})
 
 
 def test_grounding_the_same_frame_again_gives_what_a_fresh_frame_gives(
@@ -547,10 +586,11 @@ def test_teachers_read_a_training_batch_as_the_plugin_reads_the_frame(
     frame, detections, record = _frame_and_boxes(generated_scenes)
     assert record["name"] == scenes[0].name
     assert int(batch.scenes.mask[0].sum()) == len(detections)
-    # the network's reading: ranks, relations and shifted crops, read outside it, are not
-    # what is taught
+    # the network's reading: ranks, relations, shifted crops and dropped words, read
+    # outside it, are not what is taught
     ensemble = ListenerGrounder({"checkpoint": paths, "read_ranks": False,
-                                 "read_relations": False, "shifted_views": False})
+                                 "read_relations": False, "shifted_views": False,
+                                 "dropped_words": False})
     for j, text in enumerate(batch.texts[0]):
         alone = ensemble.grounder_ground(sentences=[text], frame=frame, detections=detections)
         n = len(alone.object_scores)

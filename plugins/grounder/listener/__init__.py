@@ -43,6 +43,11 @@ above 0.5), the product over all sentences. Options:
   (`inference.VIEW_SHIFTS`): the choice depends less on where the detector happened to
   put the box (docs/grounder.md, "Shifted crops"), for about 15 ms more grounding per
   frame on a 2-core CPU. Default true; false reads each crop once, as in training.
+* `dropped_words` — also read each sentence of three words or more once per word with
+  that word dropped, as training's word dropout drops one, and take the mean of the
+  readings' scores (`inference.dropped_word_readings`): no one word's reading decides a
+  choice alone (docs/grounder.md, "Dropped-word readings"). Default true; false reads
+  each sentence once, as in training.
 * `drop_hesitations` — leave hesitation sounds ("uh", "um", "er", "hmm") and "you know"
   out of every sentence, and keep a small word said twice in a row ("the the") once, as
   spoken instructions carry them and the typed ones the listener learnt from do not
@@ -64,7 +69,7 @@ from plugins.grounder.listener.neighbours import DEFAULT_SIMILARITY
 OPTION_DEFAULTS: dict[str, Any] = {"checkpoint": "models/grounder.pt", "colour_names": True,
                                    "word_neighbours": True, "drop_hesitations": True,
                                    "read_ranks": True, "read_relations": True,
-                                   "shifted_views": True,
+                                   "shifted_views": True, "dropped_words": True,
                                    "neighbour_similarity": DEFAULT_SIMILARITY}
 TRAIN_HINT = ("saypick train grounder --data data --out models/grounder.pt "
               "(after `saypick data generate --split train` and `--split val`)")
@@ -83,6 +88,7 @@ class ListenerGrounder:
         read_ranks = flag_option(owner, options, OPTION_DEFAULTS, "read_ranks")
         read_relations = flag_option(owner, options, OPTION_DEFAULTS, "read_relations")
         shifted_views = flag_option(owner, options, OPTION_DEFAULTS, "shifted_views")
+        dropped_words = flag_option(owner, options, OPTION_DEFAULTS, "dropped_words")
         similarity: float | None = number_option(owner, options, OPTION_DEFAULTS,
                                                  "neighbour_similarity", 0.0, 1.0)
         if not flag_option(owner, options, OPTION_DEFAULTS, "word_neighbours"):
@@ -116,7 +122,8 @@ class ListenerGrounder:
             try:
                 members.append(LoadedListener.from_checkpoint(path, colour_names, similarity,
                                                               read_ranks, read_relations,
-                                                              shifted_views))
+                                                              shifted_views,
+                                                              dropped_words))
             except (OSError, RuntimeError, KeyError, ValueError) as exc:
                 raise ValueError(f"{owner}: cannot load {path}: {exc}") from exc
         self.listener = ListenerEnsemble(members)

@@ -35,7 +35,7 @@ from plugins.grounder.listener.relations import (
     relation_phrase,
 )
 from plugins.grounder.listener.sentence import SentenceEncoder, shared_encoder
-from plugins.grounder.listener.text import Vocabulary
+from plugins.grounder.listener.text import UNK, Vocabulary
 
 SURE_DESTINATION = 0.5  # below this the instruction's own box guess yields to the replies
 # How much a group member's relation to the neighbour weighs beside the network's own
@@ -47,6 +47,39 @@ RELATION_WEIGHT = 2.0
 # each look is one the network knows; the mean vector depends less on where the detector
 # happened to put the box (docs/grounder.md, "Shifted crops").
 VIEW_SHIFTS = ((0.05, 0.0), (-0.05, 0.0), (0.0, 0.05), (0.0, -0.05))
+# Other readings of each sentence: it again with each word in turn dropped as training's
+# word dropout drops one (its id read as UNK, its trigrams gone: model.TextEncoder). The
+# score is the mean over the readings, so no one word decides a choice alone
+# (docs/grounder.md, "Dropped-word readings"). Shorter sentences are read only as said:
+# without one of two words, too little is left to read.
+DROPPED_WORDS_MIN_LENGTH = 3
+
+
+def dropped_word_readings(ids: torch.Tensor, grams: torch.Tensor, first: int
+                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Texts' word ids (T, L) and trigrams (T, L, G) -> the rows to read: every text as
+    it is, then, for each of the `first` texts that has at least DROPPED_WORDS_MIN_LENGTH
+    words, once per word with that word dropped; and each row's text (R,)."""
+    rows_ids, rows_grams, owners = [ids], [grams], [torch.arange(len(ids))]
+    for text, length in enumerate((ids[:first] > 0).sum(1).tolist()):
+        if length < DROPPED_WORDS_MIN_LENGTH:
+            continue
+        at = torch.arange(length)
+        views = ids[text].repeat(length, 1)
+        views[at, at] = UNK
+        view_grams = grams[text].repeat(length, 1, 1)
+        view_grams[at, at] = 0
+        rows_ids.append(views)
+        rows_grams.append(view_grams)
+        owners.append(torch.full((length,), text))
+    return torch.cat(rows_ids), torch.cat(rows_grams), torch.cat(owners)
+
+
+def mean_by_text(scores: torch.Tensor, owners: torch.Tensor, texts: int) -> torch.Tensor:
+    """Rows' scores (R, N) -> each text's mean over its rows (texts, N)."""
+    total = torch.zeros((texts, scores.shape[1]), dtype=scores.dtype).index_add_(0, owners,
+                                                                                 scores)
+    return total / torch.bincount(owners, minlength=texts)[:, None].to(scores.dtype)
 
 
 def first_reading(readers: list[Callable[[str], str | None]]) -> Callable[[str], str | None]:
@@ -136,6 +169,8 @@ class LoadedListener:
     read_relations: bool = True
     # read each candidate's crop at VIEW_SHIFTS too, and average the vectors
     shifted_views: bool = False
+    # read each sentence with each word dropped in turn too, and average the scores
+    dropped_words: bool = False
     # The last frame's candidate features and vectors: a clarification grounds the same
     # frame and boxes again with one more sentence, and these are most of the cost.
     _seen: _Seen | None = field(default=None, repr=False)
@@ -144,14 +179,17 @@ class LoadedListener:
     def from_checkpoint(cls, path: str | Path, colour_names: bool = True,
                         neighbour_similarity: float | None = None,
                         read_ranks: bool = True, read_relations: bool = True,
-                        shifted_views: bool = False) -> LoadedListener:
+                        shifted_views: bool = False, dropped_words: bool = False
+                        ) -> LoadedListener:
         """`colour_names`: read a colour name it never learnt as its palette colour's
         word (colours.py); `neighbour_similarity`: read another word it never learnt as
         the learnt word nearest in meaning, when at least this close (neighbours.py);
         `read_ranks`: read an ordinal as a rank along a side (ranks.py);
         `read_relations`: read a relation to a neighbour as the group member beside what
         the neighbour's words fit (relations.py); `shifted_views`: read each candidate's
-        crop at VIEW_SHIFTS too and average its vectors. The plugin does all of these by
+        crop at VIEW_SHIFTS too and average its vectors; `dropped_words`: read each
+        sentence with each word dropped in turn too (dropped_word_readings) and average the
+        scores. The plugin does all of these by
         default; with none, sentences and crops are read exactly as in training."""
         data = read_checkpoint(path, "listener", CHECKPOINT_FORMAT)
         model = Listener(ListenerConfig(**data["config"]))
@@ -164,7 +202,8 @@ class LoadedListener:
         if neighbour_similarity is not None:
             readers.append(WordNeighbours(data["vocab"], neighbour_similarity))
         vocab = Vocabulary(data["vocab"], aliases=first_reading(readers) if readers else None)
-        return cls(model, vocab, meta, encoder, read_ranks, read_relations, shifted_views)
+        return cls(model, vocab, meta, encoder, read_ranks, read_relations, shifted_views,
+                   dropped_words)
 
     def ground(self, sentences: list[str], rgb: np.ndarray, depth: np.ndarray,
                boxes: list[list[float]]) -> tuple[list[float], list[float]]:
@@ -183,9 +222,16 @@ class LoadedListener:
         texts = sentences + rests + list(extra or [])
         ids, grams = self.vocab.encode(texts)
         vectors = self.sentences.encode(texts) if self.sentences is not None else None
-        scores = self.model.scores(seen.batch, ids[None], grams[None], seen.encoded,
-                                   vectors[None] if vectors is not None else None)[0].numpy()
         n, r = len(sentences), len(sentences) + len(rests)
+        rows_ids, rows_grams, owners = ids, grams, torch.arange(len(texts))
+        if self.dropped_words:
+            # the sentences only: a rank's or relation's parts are phrases cut out of one,
+            # read as they are to weigh where each part's own words fit
+            rows_ids, rows_grams, owners = dropped_word_readings(ids, grams, n)
+        row_vectors = vectors[owners] if vectors is not None else None
+        scores = self.model.scores(seen.batch, rows_ids[None], rows_grams[None], seen.encoded,
+                                   row_vectors[None] if row_vectors is not None else None)[0]
+        scores = mean_by_text(scores, owners, len(texts)).numpy()
         return SentenceReading(scores[:n], scores[n:r], scores[r:], ids[:n], grams[:n],
                                vectors[:n] if vectors is not None else None,
                                seen.features.quadrant)
