@@ -19,6 +19,7 @@ from plugins.grounder.listener.model import (
     ListenerConfig,
     SceneBatch,
     collate,
+    drop_words,
 )
 from plugins.grounder.listener.neighbours import WordNeighbours
 from plugins.grounder.listener.ranks import (
@@ -35,7 +36,7 @@ from plugins.grounder.listener.relations import (
     relation_phrase,
 )
 from plugins.grounder.listener.sentence import SentenceEncoder, shared_encoder
-from plugins.grounder.listener.text import UNK, Vocabulary
+from plugins.grounder.listener.text import Vocabulary
 
 SURE_DESTINATION = 0.5  # below this the instruction's own box guess yields to the replies
 # How much a group member's relation to the neighbour weighs beside the network's own
@@ -48,7 +49,7 @@ RELATION_WEIGHT = 2.0
 # happened to put the box (docs/grounder.md, "Shifted crops").
 VIEW_SHIFTS = ((0.05, 0.0), (-0.05, 0.0), (0.0, 0.05), (0.0, -0.05))
 # Other readings of each sentence: it again with each word in turn dropped as training's
-# word dropout drops one (its id read as UNK, its trigrams gone: model.TextEncoder). The
+# word dropout drops one (model.drop_words: its id read as UNK, its trigrams gone). The
 # score is the mean over the readings, so no one word decides a choice alone
 # (docs/grounder.md, "Dropped-word readings"). Shorter sentences are read only as said:
 # without one of two words, too little is left to read.
@@ -56,7 +57,7 @@ DROPPED_WORDS_MIN_LENGTH = 3
 
 
 def dropped_word_readings(ids: torch.Tensor, grams: torch.Tensor, first: int
-                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Texts' word ids (T, L) and trigrams (T, L, G) -> the rows to read: every text as
     it is, then, for each of the `first` texts that has at least DROPPED_WORDS_MIN_LENGTH
     words, once per word with that word dropped; and each row's text (R,)."""
@@ -64,13 +65,12 @@ def dropped_word_readings(ids: torch.Tensor, grams: torch.Tensor, first: int
     for text, length in enumerate((ids[:first] > 0).sum(1).tolist()):
         if length < DROPPED_WORDS_MIN_LENGTH:
             continue
-        at = torch.arange(length)
-        views = ids[text].repeat(length, 1)
-        views[at, at] = UNK
-        view_grams = grams[text].repeat(length, 1, 1)
-        view_grams[at, at] = 0
-        rows_ids.append(views)
-        rows_grams.append(view_grams)
+        # row k drops word k: the first `length` columns of an identity matrix
+        dropped = torch.eye(length, ids.shape[1], dtype=torch.bool)
+        dropped_ids, dropped_grams = drop_words(ids[text].expand(length, -1),
+                                                grams[text].expand(length, -1, -1), dropped)
+        rows_ids.append(dropped_ids)
+        rows_grams.append(dropped_grams)
         owners.append(torch.full((length,), text))
     return torch.cat(rows_ids), torch.cat(rows_grams), torch.cat(owners)
 
@@ -188,9 +188,9 @@ class LoadedListener:
         `read_relations`: read a relation to a neighbour as the group member beside what
         the neighbour's words fit (relations.py); `shifted_views`: read each candidate's
         crop at VIEW_SHIFTS too and average its vectors; `dropped_words`: read each
-        sentence with each word dropped in turn too (dropped_word_readings) and average the
-        scores. The plugin does all of these by
-        default; with none, sentences and crops are read exactly as in training."""
+        sentence with each word dropped in turn too (dropped_word_readings) and average
+        the scores. The plugin does all of these by default; with none, sentences and
+        crops are read exactly as in training."""
         data = read_checkpoint(path, "listener", CHECKPOINT_FORMAT)
         model = Listener(ListenerConfig(**data["config"]))
         model.load_state_dict(data["model"])
@@ -228,6 +228,8 @@ class LoadedListener:
             # the sentences only: a rank's or relation's parts are phrases cut out of one,
             # read as they are to weigh where each part's own words fit
             rows_ids, rows_grams, owners = dropped_word_readings(ids, grams, n)
+        # a pretrained sentence vector is the sentence's as said: training drops no
+        # word from it either (model.TextEncoder)
         row_vectors = vectors[owners] if vectors is not None else None
         scores = self.model.scores(seen.batch, rows_ids[None], rows_grams[None], seen.encoded,
                                    row_vectors[None] if row_vectors is not None else None)[0]

@@ -29,7 +29,7 @@ from plugins.grounder.listener.features import (
     POOLED_DIM,
     SceneFeatures,
 )
-from plugins.grounder.listener.text import NGRAM_BUCKETS
+from plugins.grounder.listener.text import NGRAM_BUCKETS, UNK
 
 CHECKPOINT_FORMAT = 1  # what a saved listener holds; bump when its layout changes
 
@@ -50,6 +50,15 @@ class ListenerConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def drop_words(ids: torch.Tensor, grams: torch.Tensor, dropped: torch.Tensor
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Word ids (..., L) and trigrams (..., L, G) with the words where `dropped` (..., L)
+    is true dropped, as the word dropout drops them in training and the dropped-word
+    readings at run time (inference.py): the id read as UNK, the trigrams gone."""
+    return (torch.where(dropped, torch.full_like(ids, UNK), ids),
+            grams.masked_fill(dropped[..., None], 0))
 
 
 class TextEncoder(nn.Module):
@@ -80,8 +89,7 @@ class TextEncoder(nn.Module):
         if self.training and self.word_dropout > 0:
             # a dropped word loses its id and its spelling: the sentence must still be read
             dropped = (torch.rand(ids.shape, device=ids.device) < self.word_dropout) & present
-            ids = torch.where(dropped, torch.ones_like(ids), ids)
-            grams = grams.masked_fill(dropped[..., None], 0)
+            ids, grams = drop_words(ids, grams, dropped)
         s, length, g = grams.shape
         gram_vectors = self.grams(grams.reshape(-1, g)).reshape(s, length, -1)
         x = self.words(ids) + gram_vectors
