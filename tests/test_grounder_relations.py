@@ -37,6 +37,16 @@ SAYPICK = ROOT / ".venv" / "bin" / "saypick"
      "take the book to the bottom right bin", "the red box"),
     ("the cup to the left of the mug goes top right", "left_of", "the cup goes top right",
      "the mug"),
+    # "in the X box" says where the target is unless a verb of placing comes before it
+    ("the one in the bottom right box, by the pink sponge", "next_to",
+     "the one in the bottom right box", "the pink sponge"),
+    # a two-coloured neighbour's band is the neighbour's
+    ("it's the one by the purple bottle with an orange label", "next_to", "it s the one",
+     "the purple bottle with an orange label"),
+    ("pick up the toy that's in the lower right container next to the cardboard box and "
+     "drop it into the left basket", "next_to",
+     "pick up the toy that s in the lower right container and drop it into the left basket",
+     "the cardboard box"),
 ])
 def test_a_relation_is_read_with_its_neighbour_and_the_sentence_left_without_them(
         sentence: str, relation: str, rest: str, anchor: str) -> None:
@@ -49,6 +59,9 @@ def test_a_relation_is_read_with_its_neighbour_and_the_sentence_left_without_the
     "put the can in the box next to the red one",  # a box's neighbour
     "grab the duck near the top of the left box",  # a place in a box
     "pick the bottle by the left edge of the bin",
+    "move the red can from the left box and set it in the box next to the mug",
+    "the one at the back of the near tray on the left",  # which tray, not by what
+    "the one at the right of the tray at the front",  # a side of a box the objects lie in
 ])
 def test_destinations_and_places_are_not_relations(sentence: str) -> None:
     assert relation_phrase(sentence) is None

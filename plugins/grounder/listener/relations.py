@@ -85,10 +85,28 @@ PLACES = frozenset({"top", "bottom", "front", "back", "rear", "edge", "side", "l
                     "far", "near", "end", "wall", "half"})
 # right before the relation these make it where the object goes ("put it next to")
 NOT_AFTER = frozenset({"it", "them", "put", "place", "drop", "move", "set"})
-# before the noun phrase the relation follows, these make it the destination's ("in the
-# box next to the red one"), not the target's
-INTO = frozenset({"in", "into", "to", "onto", "inside"})
+# before the noun phrase the relation follows, these make it the destination's ("into
+# the box next to the red one"), not the target's
+INTO = frozenset({"into", "to", "onto"})
+# these do only after a verb of placing ("put the can in the box next to the red one"):
+# elsewhere "in the left box" says where the target is ("the one in the left box, by the
+# sponge", "grab the can in the box next to the mug")
+IN = frozenset({"in", "inside"})
+PLACING = frozenset({
+    "put", "place", "drop", "stick", "toss", "throw", "move", "set", "leave", "bring",
+    "transfer", "dump", "deposit", "shift", "carry", "relocate", "insert", "stuff", "pop",
+    "slide", "lay", "stash", "store", "return", "go", "goes", "belongs", "chuck", "plop",
+    "send", "park", "shove", "lob", "stack", "pack", "stow", "transferred", "dropped",
+    "moved", "placed", "relocated", "deposited", "tossed"})
+# the boxes the objects lie in are never a neighbour ("the one at the right of the
+# tray"); "box" and "container" are also the names of objects
+CONTAINERS = frozenset({"bin", "bins", "tray", "trays", "crate", "crates", "basket",
+                        "baskets"})
 ARTICLES = frozenset({"the", "a", "an", "that", "this"})
+# "the bottle with an orange label": the band or part of a two-coloured neighbour
+BANDS = frozenset({"band", "bands", "stripe", "stripes", "label", "labels", "part", "parts",
+                   "strip", "lid", "cap", "ring", "rings", "spot", "spots", "dot", "dots",
+                   "trim", "writing", "pattern"})
 GAP_SCALE = 100.0  # pixels: a gap this wide between two boxes costs one unit
 NEARER = 0.2  # per unit of the distance between the middles, for "next to"
 COST = 0.1  # score per unit of cost: a wrong side (one unit) weighs a training margin,
@@ -112,15 +130,19 @@ def relation_phrase(sentence: str) -> RelationPhrase | None:
             if tuple(tokens[i:i + len(words)]) != words:
                 continue
             start = i + len(words)
+            if words == ("near",) and tokens[i - 1] in ARTICLES:
+                break  # "the near bin on the right": which bin, not by what
             end = start
             while end < len(tokens) and (tokens[end] not in ANCHOR_ENDS
-                                         or _colour_pair_at(tokens, end)):
+                                         or _colour_pair_at(tokens, end)
+                                         or _band_at(tokens, end)):
                 end += 1
             end = _past_its_colour(tokens, end)
             anchor = tokens[start:end]
             named = [w for w in anchor if w not in ARTICLES]
             rest = tokens[:i] + tokens[end:]
-            if named and named[0] not in PLACES and any(w not in ARTICLES for w in rest):
+            if (named and named[0] not in PLACES and named[0] not in CONTAINERS
+                    and any(w not in ARTICLES for w in rest)):
                 return RelationPhrase(relation, " ".join(rest), " ".join(anchor))
             break
     return None
@@ -129,6 +151,12 @@ def relation_phrase(sentence: str) -> RelationPhrase | None:
 def _colour_pair_at(tokens: list[str], i: int) -> bool:
     """tokens[i] is the "and" of a colour pair: "the pink and purple box"."""
     return tokens[i] == "and" and any(_is_colour(w) for w in tokens[i + 1:i + 3])
+
+
+def _band_at(tokens: list[str], i: int) -> bool:
+    """tokens[i] is the "with" of a band the neighbour has: "with a (pink) stripe"."""
+    return (tokens[i] == "with" and tokens[i + 1:i + 2] in (["a"], ["an"])
+            and any(w in BANDS for w in tokens[i + 2:i + 5]))
 
 
 def _past_its_colour(tokens: list[str], i: int) -> int:
@@ -147,11 +175,15 @@ def _is_colour(word: str) -> bool:
 
 
 def _destination_before(tokens: list[str], i: int) -> bool:
-    """The noun phrase ending at tokens[i - 1] follows "in", "into"...: a destination."""
+    """The noun phrase ending at tokens[i - 1] follows "into", "to", or "in" after a verb
+    of placing: a destination."""
     j = i - 1
     while j > 0 and tokens[j] not in ARTICLES:
         j -= 1
-    return j > 0 and tokens[j - 1] in INTO
+    if j == 0:
+        return False
+    before = tokens[j - 1]
+    return before in INTO or (before in IN and any(w in PLACING for w in tokens[:j - 1]))
 
 
 def box_tops(heights: np.ndarray, boxes: np.ndarray) -> np.ndarray:
@@ -211,3 +243,4 @@ def relation_fits(phrase: RelationPhrase, rest_scores: np.ndarray,
                 if j == member or candidates[j].iou(candidates[member]) >= DUPLICATE_IOU]
         fit[row, same] = -np.inf
     return group, fit.max(1)
+
