@@ -495,6 +495,36 @@ def test_dropped_words_score_each_sentence_as_the_mean_of_its_readings_without_e
         ListenerGrounder({"dropped_words": 1})
 
 
+def test_a_box_named_as_where_the_target_lies_costs_the_other_boxes_candidates(
+        shipped: ListenerGrounder, generated_scenes: Path) -> None:
+    from plugins.grounder.listener.inference import SOURCE_BOX_COST
+
+    frame, detections, _ = _frame_and_boxes(generated_scenes)
+    assert shipped.listener.members[0].read_source_box  # the plugin's default
+    plain = ListenerGrounder({"read_source_box": False})
+    width, height = frame.rgb.shape[1], frame.rgb.shape[0]
+    in_top_left = np.array([d.box.center[0] < width / 2 and d.box.center[1] < height / 2
+                            for d in detections])
+    assert in_top_left.any() and not in_top_left.all()
+    # the box it goes to is the destination; the other box it names is where it lies
+    sentence = "move the red thing from the top left box to the bottom right box"
+    on = np.array(shipped.grounder_ground(sentences=[sentence], frame=frame,
+                                          detections=detections).object_scores)
+    off = np.array(plain.grounder_ground(sentences=[sentence], frame=frame,
+                                         detections=detections).object_scores)
+    assert np.allclose(on[in_top_left], off[in_top_left], atol=1e-5)
+    assert np.allclose(on[~in_top_left], off[~in_top_left] - SOURCE_BOX_COST, atol=1e-5)
+    # a sentence that names only where the object goes is read as before
+    only = "move the red thing to the bottom right box"
+    assert np.allclose(
+        shipped.grounder_ground(sentences=[only], frame=frame,
+                                detections=detections).object_scores,
+        plain.grounder_ground(sentences=[only], frame=frame,
+                              detections=detections).object_scores, atol=1e-5)
+    with pytest.raises(ValueError, match="read_source_box"):
+        ListenerGrounder({"read_source_box": "yes"})
+
+
 def test_grounding_the_same_frame_again_gives_what_a_fresh_frame_gives(
         shipped: ListenerGrounder, generated_scenes: Path) -> None:
     # clarifications reuse the frame's candidate features; the scores must not notice

@@ -38,6 +38,13 @@ above 0.5), the product over all sentences. Options:
   the network's own reading (`relations.py`): each member's score loses what its place
   falls short of the best-placed member's, so where the two readings end close the
   robot asks. Default true.
+* `read_source_box` — read the box a sentence says its target lies in ("the one in
+  the bottom right box", "the toy sitting in the upper right tray": a box it names
+  other than where the object goes, `places.py`), count a rank or place a relation
+  among that box's candidates only, and take 0.2 (twice the training margin) off that
+  sentence's score for every candidate in another box, so that no other word of it
+  outweighs the box (`inference.SOURCE_BOX_COST`; docs/grounder.md, "The box the target
+  lies in"). Default true.
 * `shifted_views` — also read each candidate's crop with its box shifted by 5% of its
   width or height, left, right, up and down, and take the mean of the five vectors
   (`inference.VIEW_SHIFTS`): the choice depends less on where the detector happened to
@@ -70,6 +77,7 @@ OPTION_DEFAULTS: dict[str, Any] = {"checkpoint": "models/grounder.pt", "colour_n
                                    "word_neighbours": True, "drop_hesitations": True,
                                    "read_ranks": True, "read_relations": True,
                                    "shifted_views": True, "dropped_words": True,
+                                   "read_source_box": True,
                                    "neighbour_similarity": DEFAULT_SIMILARITY}
 TRAIN_HINT = ("saypick train grounder --data data --out models/grounder.pt "
               "(after `saypick data generate --split train` and `--split val`)")
@@ -89,6 +97,7 @@ class ListenerGrounder:
         read_relations = flag_option(owner, options, OPTION_DEFAULTS, "read_relations")
         shifted_views = flag_option(owner, options, OPTION_DEFAULTS, "shifted_views")
         dropped_words = flag_option(owner, options, OPTION_DEFAULTS, "dropped_words")
+        read_source_box = flag_option(owner, options, OPTION_DEFAULTS, "read_source_box")
         similarity: float | None = number_option(owner, options, OPTION_DEFAULTS,
                                                  "neighbour_similarity", 0.0, 1.0)
         if not flag_option(owner, options, OPTION_DEFAULTS, "word_neighbours"):
@@ -123,7 +132,8 @@ class ListenerGrounder:
                 members.append(LoadedListener.from_checkpoint(path, colour_names, similarity,
                                                               read_ranks, read_relations,
                                                               shifted_views,
-                                                              dropped_words))
+                                                              dropped_words,
+                                                              read_source_box))
             except (OSError, RuntimeError, KeyError, ValueError) as exc:
                 raise ValueError(f"{owner}: cannot load {path}: {exc}") from exc
         self.listener = ListenerEnsemble(members)

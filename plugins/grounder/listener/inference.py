@@ -11,6 +11,7 @@ import torch
 
 from orchestrator.checkpoints import fold_batch_norms, read_checkpoint
 from orchestrator.imaging import height_map
+from orchestrator.types import BOX_CODES
 from plugins.grounder.listener.colours import colour_alias
 from plugins.grounder.listener.features import SceneFeatures, crops, scene_features
 from plugins.grounder.listener.model import (
@@ -22,6 +23,7 @@ from plugins.grounder.listener.model import (
     drop_words,
 )
 from plugins.grounder.listener.neighbours import WordNeighbours
+from plugins.grounder.listener.places import source_box
 from plugins.grounder.listener.ranks import (
     RankPhrase,
     lead_with,
@@ -39,6 +41,12 @@ from plugins.grounder.listener.sentence import SentenceEncoder, shared_encoder
 from plugins.grounder.listener.text import Vocabulary
 
 SURE_DESTINATION = 0.5  # below this the instruction's own box guess yields to the replies
+# A sentence that says which box its target lies in ("the one in the bottom right box")
+# names the surest thing people say about a place: the candidates in the other boxes
+# lose this much on that sentence's score, twice the training margin, so a strong colour
+# or neighbour word elsewhere in it cannot outweigh the box (docs/grounder.md, "The box
+# the target lies in")
+SOURCE_BOX_COST = 0.2
 # How much a group member's relation to the neighbour weighs beside the network's own
 # score: each member loses twice its fit's shortfall from the best-fitting member's
 # (measured against 1.0 and the rank's way of leading, docs/grounder.md)
@@ -171,6 +179,8 @@ class LoadedListener:
     shifted_views: bool = False
     # read each sentence with each word dropped in turn too, and average the scores
     dropped_words: bool = False
+    # read the box a sentence says its target lies in, and keep the target to it
+    read_source_box: bool = False
     # The last frame's candidate features and vectors: a clarification grounds the same
     # frame and boxes again with one more sentence, and these are most of the cost.
     _seen: _Seen | None = field(default=None, repr=False)
@@ -179,8 +189,8 @@ class LoadedListener:
     def from_checkpoint(cls, path: str | Path, colour_names: bool = True,
                         neighbour_similarity: float | None = None,
                         read_ranks: bool = True, read_relations: bool = True,
-                        shifted_views: bool = False, dropped_words: bool = False
-                        ) -> LoadedListener:
+                        shifted_views: bool = False, dropped_words: bool = False,
+                        read_source_box: bool = False) -> LoadedListener:
         """`colour_names`: read a colour name it never learnt as its palette colour's
         word (colours.py); `neighbour_similarity`: read another word it never learnt as
         the learnt word nearest in meaning, when at least this close (neighbours.py);
@@ -189,8 +199,10 @@ class LoadedListener:
         the neighbour's words fit (relations.py); `shifted_views`: read each candidate's
         crop at VIEW_SHIFTS too and average its vectors; `dropped_words`: read each
         sentence with each word dropped in turn too (dropped_word_readings) and average
-        the scores. The plugin does all of these by default; with none, sentences and
-        crops are read exactly as in training."""
+        the scores; `read_source_box`: read the box a sentence says its target lies in
+        (places.py) and keep its rank, relation and score to that box (located). The
+        plugin does all of these by default; with none, sentences and crops are read
+        exactly as in training."""
         data = read_checkpoint(path, "listener", CHECKPOINT_FORMAT)
         model = Listener(ListenerConfig(**data["config"]))
         model.load_state_dict(data["model"])
@@ -203,7 +215,7 @@ class LoadedListener:
             readers.append(WordNeighbours(data["vocab"], neighbour_similarity))
         vocab = Vocabulary(data["vocab"], aliases=first_reading(readers) if readers else None)
         return cls(model, vocab, meta, encoder, read_ranks, read_relations, shifted_views,
-                   dropped_words)
+                   dropped_words, read_source_box)
 
     def ground(self, sentences: list[str], rgb: np.ndarray, depth: np.ndarray,
                boxes: list[list[float]]) -> tuple[list[float], list[float]]:
@@ -298,10 +310,13 @@ def ground_together(members: list[LoadedListener], sentences: list[str], rgb: np
     readings = [member.read_sentences(sentences, phrases, read, extra) for member in members]
     scores = np.mean([r.scores for r in readings], axis=0).astype(np.float32)
     rests = np.mean([r.rests for r in readings], axis=0).astype(np.float32)
-    scores = ranks_read(phrases, scores, rests, read.boxes)
+    inside = (source_boxes(members, readings, sentences, scores)
+              if members[0].read_source_box else [None] * len(sentences))
+    scores = ranks_read(phrases, scores, rests, read.boxes, inside)
     if extra:
         parts = np.mean([r.extra for r in readings], axis=0).astype(np.float32)
-        scores = relations_read(related, scores, parts, read)
+        scores = relations_read(related, scores, parts, read, inside)
+    scores = located(scores, inside)
     total = scores.sum(0)
     best = int(total.argmax())
     probs = np.mean([m.destinations(r, best) for m, r in zip(members, readings, strict=True)],
@@ -315,16 +330,54 @@ def ground_together(members: list[LoadedListener], sentences: list[str], rgb: np
     return [float(v) for v in total], [float(v) for v in destination]
 
 
+def source_boxes(members: list[LoadedListener], readings: list[SentenceReading],
+                 sentences: list[str], scores: np.ndarray) -> list[np.ndarray | None]:
+    """For each sentence, which candidates lie in the box it says its target lies in
+    (places.source_box: a box it names other than its destination, which the
+    destination head reads with the best candidate so far), or None where it names no
+    such box or no candidate lies there."""
+    best = int(scores.sum(0).argmax())
+    heads = np.mean([m.destinations(r, best) for m, r in zip(members, readings, strict=True)],
+                    axis=0)
+    quadrant = readings[0].quadrant.numpy()
+    inside: list[np.ndarray | None] = []
+    for sentence, head in zip(sentences, heads, strict=True):
+        named = source_box(sentence, BOX_CODES[int(head.argmax())])
+        mask = quadrant == BOX_CODES.index(named) if named is not None else None
+        inside.append(mask if mask is not None and mask.any() else None)
+    return inside
+
+
+def located(scores: np.ndarray, inside: list[np.ndarray | None]) -> np.ndarray:
+    """Each sentence's scores less SOURCE_BOX_COST for the candidates outside the box it
+    says its target lies in (`inside`, from source_boxes)."""
+    scores = scores.copy()
+    for i, mask in enumerate(inside):
+        if mask is not None:
+            scores[i] -= SOURCE_BOX_COST * (~mask)
+    return scores
+
+
+def within(rest: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
+    """A sentence's scores without its rank or relation, for forming the group, kept to
+    the box the sentence names (`mask`): "the second toy from the top in the upper right
+    tray" counts that tray's toys."""
+    return rest if mask is None else np.where(mask, rest, -np.inf).astype(np.float32)
+
+
 def relations_read(related: list[RelationPhrase | None], scores: np.ndarray,
-                   parts: np.ndarray, read: FrameReading) -> np.ndarray:
+                   parts: np.ndarray, read: FrameReading,
+                   inside: list[np.ndarray | None] | None = None) -> np.ndarray:
     """Each sentence's scores with its relation to a neighbour read (relations.py):
     `parts` holds, in order, the scores of each related sentence without the relation
-    and of the neighbour's words."""
+    and of the neighbour's words; the group is kept to the box each sentence names
+    (`inside`, from source_boxes)."""
     scores = scores.copy()
     tops = box_tops(read.heights, read.boxes)
     found = [(i, r) for i, r in enumerate(related) if r is not None]
     for k, (i, phrase) in enumerate(found):
-        fitted = relation_fits(phrase, parts[2 * k], parts[2 * k + 1], read.boxes, tops)
+        rest = within(parts[2 * k], inside[i] if inside is not None else None)
+        fitted = relation_fits(phrase, rest, parts[2 * k + 1], read.boxes, tops)
         if fitted is None:
             continue
         group, fit = fitted
@@ -333,9 +386,11 @@ def relations_read(related: list[RelationPhrase | None], scores: np.ndarray,
 
 
 def ranks_read(phrases: list[RankPhrase | None], scores: np.ndarray, rests: np.ndarray,
-               boxes: np.ndarray) -> np.ndarray:
+               boxes: np.ndarray, inside: list[np.ndarray | None] | None = None
+               ) -> np.ndarray:
     """Each sentence's scores (sentences, boxes) with its rank read (ranks.py): `rests`
-    holds the scores of each ranked sentence without its rank words, in order."""
+    holds the scores of each ranked sentence without its rank words, in order; the
+    group is kept to the box each sentence names (`inside`, from source_boxes)."""
     scores = scores.copy()
     ranked = [(i, p) for i, p in enumerate(phrases) if p is not None]
     for (i, phrase), rest in zip(ranked, rests, strict=True):
@@ -345,7 +400,8 @@ def ranks_read(phrases: list[RankPhrase | None], scores: np.ndarray, rests: np.n
         if replied is not None:
             scores[i] = replied
             continue
-        picked = pick_by_rank(phrase, rest, scores[i], boxes)
+        picked = pick_by_rank(phrase, within(rest, inside[i] if inside is not None else None),
+                              scores[i], boxes)
         if picked is not None:
             scores[i] = lead_with(scores[i], *picked)
     return scores
