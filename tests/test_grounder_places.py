@@ -51,6 +51,7 @@ def test_a_place_in_a_box_is_not_the_box_it_is_in() -> None:
     ("the one in the bottom right box, by the pink sponge", "tr", "br"),  # a reply
     ("put the mug in the box", "tl", None),  # no box named
     ("take the can in the top left box or the top right box", "bl", None),  # two others
+    ("put the can into the top right top right box", "tr", None),  # said twice, as spoken
 ])
 def test_the_source_is_the_one_box_named_that_is_not_the_destination(
         sentence: str, destination: str, source: str | None) -> None:

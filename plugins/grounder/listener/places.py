@@ -91,8 +91,7 @@ def source_box(sentence: str, destination: str | None) -> str | None:
     is not `destination` (the box the object goes to, as the destination head reads
     this sentence; None for a sentence that names none). None when it names two
     other boxes, or none."""
-    named = [code for _, code in box_mentions(sentence)]
-    others = set(named) - {destination}
-    if destination in named and named.count(destination) > 1:
-        others.add(destination)  # "from the left box ... into the left box": both
+    # the destination said twice ("into the top-right, top-right bin") is still only
+    # where the object goes
+    others = {code for _, code in box_mentions(sentence)} - {destination}
     return next(iter(others)) if len(others) == 1 else None
