@@ -32,7 +32,6 @@ CONTAINERS = frozenset({"box", "boxes", "bin", "bins", "tray", "trays", "crate",
 # of the tray", "the upper left part of the bin")
 INSIDE = frozenset({"corner", "part", "half", "side", "edge", "end", "area", "region",
                     "bit", "section", "spot", "wall"})
-BOX_CODES = ("tl", "tr", "bl", "br")
 
 
 def box_mentions(sentence: str) -> list[tuple[int, str]]:
