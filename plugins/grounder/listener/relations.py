@@ -99,9 +99,9 @@ PLACING = frozenset({
     "send", "park", "shove", "lob", "stack", "pack", "stow", "transferred", "dropped",
     "moved", "placed", "relocated", "deposited", "tossed"})
 # the boxes the objects lie in are never a neighbour ("the one at the right of the
-# tray"); "box" and "container" are also the names of objects
-CONTAINERS = frozenset({"bin", "bins", "tray", "trays", "crate", "crates", "basket",
-                        "baskets"})
+# tray"); "box" and "container" also name objects, so they are not among these
+BIN_WORDS = frozenset({"bin", "bins", "tray", "trays", "crate", "crates", "basket",
+                       "baskets"})
 ARTICLES = frozenset({"the", "a", "an", "that", "this"})
 # "the bottle with an orange label": the band or part of a two-coloured neighbour
 BANDS = frozenset({"band", "bands", "stripe", "stripes", "label", "labels", "part", "parts",
@@ -141,7 +141,7 @@ def relation_phrase(sentence: str) -> RelationPhrase | None:
             anchor = tokens[start:end]
             named = [w for w in anchor if w not in ARTICLES]
             rest = tokens[:i] + tokens[end:]
-            if (named and named[0] not in PLACES and named[0] not in CONTAINERS
+            if (named and named[0] not in PLACES and named[0] not in BIN_WORDS
                     and any(w not in ARTICLES for w in rest)):
                 return RelationPhrase(relation, " ".join(rest), " ".join(anchor))
             break
@@ -243,4 +243,3 @@ def relation_fits(phrase: RelationPhrase, rest_scores: np.ndarray,
                 if j == member or candidates[j].iou(candidates[member]) >= DUPLICATE_IOU]
         fit[row, same] = -np.inf
     return group, fit.max(1)
-
