@@ -310,8 +310,12 @@ def ground_together(members: list[LoadedListener], sentences: list[str], rgb: np
     readings = [member.read_sentences(sentences, phrases, read, extra) for member in members]
     scores = np.mean([r.scores for r in readings], axis=0).astype(np.float32)
     rests = np.mean([r.rests for r in readings], axis=0).astype(np.float32)
-    inside = (source_boxes(members, readings, sentences, scores)
-              if members[0].read_source_box else [None] * len(sentences))
+    # the destination head is told the best candidate's box; read it once for the best
+    # so far, which names each sentence's source box, and again only if the best moves
+    first = int(scores.sum(0).argmax())
+    heads = read_destinations(members, readings, first) if members[0].read_source_box else None
+    inside = (source_boxes(sentences, heads, readings[0].quadrant.numpy())
+              if heads is not None else [None] * len(sentences))
     scores = ranks_read(phrases, scores, rests, read.boxes, inside)
     if extra:
         parts = np.mean([r.extra for r in readings], axis=0).astype(np.float32)
@@ -319,8 +323,8 @@ def ground_together(members: list[LoadedListener], sentences: list[str], rgb: np
     scores = located(scores, inside)
     total = scores.sum(0)
     best = int(total.argmax())
-    probs = np.mean([m.destinations(r, best) for m, r in zip(members, readings, strict=True)],
-                    axis=0)
+    probs = (heads if heads is not None and best == first
+             else read_destinations(members, readings, best))
     # The instruction names the destination; a reply ("the one in the left box") is
     # about the target, so it counts only when the instruction left the box open.
     destination = torch.from_numpy(probs[0])
@@ -330,16 +334,20 @@ def ground_together(members: list[LoadedListener], sentences: list[str], rgb: np
     return [float(v) for v in total], [float(v) for v in destination]
 
 
-def source_boxes(members: list[LoadedListener], readings: list[SentenceReading],
-                 sentences: list[str], scores: np.ndarray) -> list[np.ndarray | None]:
-    """For each sentence, which candidates lie in the box it says its target lies in
-    (places.source_box: a box it names other than its destination, which the
-    destination head reads with the best candidate so far), or None where it names no
-    such box or no candidate lies there."""
-    best = int(scores.sum(0).argmax())
-    heads = np.mean([m.destinations(r, best) for m, r in zip(members, readings, strict=True)],
-                    axis=0)
-    quadrant = readings[0].quadrant.numpy()
+def read_destinations(members: list[LoadedListener], readings: list[SentenceReading],
+                      best: int) -> np.ndarray:
+    """Each sentence's destination probabilities (sentences, 4), the members' mean, the
+    target being candidate `best`."""
+    return np.mean([m.destinations(r, best) for m, r in zip(members, readings, strict=True)],
+                   axis=0)
+
+
+def source_boxes(sentences: list[str], heads: np.ndarray, quadrant: np.ndarray
+                 ) -> list[np.ndarray | None]:
+    """For each sentence, which candidates (by `quadrant`, BOX_CODES order) lie in the
+    box it says its target lies in (places.source_box: a box it names other than its
+    destination, the argmax of its row of `heads`), or None where it names no such box
+    or no candidate lies there."""
     inside: list[np.ndarray | None] = []
     for sentence, head in zip(sentences, heads, strict=True):
         named = source_box(sentence, BOX_CODES[int(head.argmax())])
@@ -367,7 +375,7 @@ def within(rest: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
 
 def relations_read(related: list[RelationPhrase | None], scores: np.ndarray,
                    parts: np.ndarray, read: FrameReading,
-                   inside: list[np.ndarray | None] | None = None) -> np.ndarray:
+                   inside: list[np.ndarray | None]) -> np.ndarray:
     """Each sentence's scores with its relation to a neighbour read (relations.py):
     `parts` holds, in order, the scores of each related sentence without the relation
     and of the neighbour's words; the group is kept to the box each sentence names
@@ -376,8 +384,8 @@ def relations_read(related: list[RelationPhrase | None], scores: np.ndarray,
     tops = box_tops(read.heights, read.boxes)
     found = [(i, r) for i, r in enumerate(related) if r is not None]
     for k, (i, phrase) in enumerate(found):
-        rest = within(parts[2 * k], inside[i] if inside is not None else None)
-        fitted = relation_fits(phrase, rest, parts[2 * k + 1], read.boxes, tops)
+        fitted = relation_fits(phrase, within(parts[2 * k], inside[i]), parts[2 * k + 1],
+                               read.boxes, tops)
         if fitted is None:
             continue
         group, fit = fitted
@@ -386,8 +394,7 @@ def relations_read(related: list[RelationPhrase | None], scores: np.ndarray,
 
 
 def ranks_read(phrases: list[RankPhrase | None], scores: np.ndarray, rests: np.ndarray,
-               boxes: np.ndarray, inside: list[np.ndarray | None] | None = None
-               ) -> np.ndarray:
+               boxes: np.ndarray, inside: list[np.ndarray | None]) -> np.ndarray:
     """Each sentence's scores (sentences, boxes) with its rank read (ranks.py): `rests`
     holds the scores of each ranked sentence without its rank words, in order; the
     group is kept to the box each sentence names (`inside`, from source_boxes)."""
@@ -400,8 +407,7 @@ def ranks_read(phrases: list[RankPhrase | None], scores: np.ndarray, rests: np.n
         if replied is not None:
             scores[i] = replied
             continue
-        picked = pick_by_rank(phrase, within(rest, inside[i] if inside is not None else None),
-                              scores[i], boxes)
+        picked = pick_by_rank(phrase, within(rest, inside[i]), scores[i], boxes)
         if picked is not None:
             scores[i] = lead_with(scores[i], *picked)
     return scores
