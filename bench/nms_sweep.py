@@ -10,7 +10,12 @@ the same ground-truth boxes, the same slivers ignored, the same 300 boxes at mos
     python bench/nms_sweep.py SCENARIO... [--demote 0.45 0.5 0.55] [--drop 0.6 0.65 0.7]
 
 Prints AP50 and boxes per scene for every `nms_iou` (demote) / `nms_drop_iou` (drop)
-pair, the configured pair marked (docs/detector.md, "Demoted, not dropped").
+pair, the configured pair marked (docs/detector.md, "Demoted, not dropped"), and beside
+it the AP50 a perfect pair check would reach: every box NMS drops for a kept box
+although it lies on another object (IoU >= 0.5 with an object other than the one the
+kept box overlaps most) demoted instead, as a pile's neighbour is. No detector can
+know the truth; the column says how much AP50 the dropping costs (docs/detector.md,
+"Objects lost to the drop").
 """
 
 from __future__ import annotations
@@ -37,7 +42,7 @@ from orchestrator.progress import ProgressBar  # noqa: E402
 from plugins.detector.ssd import OPTION_DEFAULTS, RANK_FLOOR, RANK_LIMIT  # noqa: E402
 from plugins.detector.ssd.detect import LoadedDetector  # noqa: E402
 from plugins.detector.ssd.metrics import average_precision  # noqa: E402
-from plugins.detector.ssd.model import demoting_nms  # noqa: E402
+from plugins.detector.ssd.model import Spare, box_iou, demoting_nms  # noqa: E402
 
 Frame = tuple[torch.Tensor, torch.Tensor, list, list]  # xyxy boxes, scores, truth, slivers
 
@@ -69,14 +74,36 @@ def read_scenes(files: list[str], config_path: str | None, checkpoint: str) -> l
     return frames
 
 
-def ap50(frames: list[Frame], demote: float, drop: float) -> tuple[float, float]:
-    """AP50 and boxes per scene with the demoting NMS at (demote, drop)."""
+def truth_spare(boxes: torch.Tensor, truth: list) -> Spare:
+    """demoting_nms's `spare` answered by the truth: a box is another object's when it
+    overlaps an object at IoU >= 0.5 other than the one the kept box overlaps most."""
+    objects = [-1] * len(boxes)
+    if truth and len(boxes):
+        truth_xyxy = torch.tensor([[x, y, x + w, y + h] for x, y, w, h in truth],
+                                  dtype=torch.float32)
+        overlap, which = box_iou(boxes, truth_xyxy).max(1)
+        objects = torch.where(overlap >= IOU_RIGHT, which, -1).tolist()
+
+    def spare(kept: int, weaker: torch.Tensor, kept_score: float,
+              weaker_scores: torch.Tensor) -> torch.Tensor:
+        return torch.tensor([objects[j] >= 0 and objects[j] != objects[kept]
+                             for j in weaker.tolist()], dtype=torch.bool)
+    return spare
+
+
+def ap50(frames: list[Frame], demote: float, drop: float,
+         perfect_pairs: bool = False) -> tuple[float, float]:
+    """AP50 and boxes per scene with the demoting NMS at (demote, drop); with
+    `perfect_pairs`, the truth spares the boxes on other objects (truth_spare)."""
     ranked, truths, ignored = [], [], []
     for boxes, scores, truth, slivers in frames:
-        kept, kept_scores = demoting_nms(boxes, scores, demote, drop, RANK_FLOOR)
+        xywh = [[x0, y0, x1 - x0, y1 - y0] for x0, y0, x1, y1 in boxes.tolist()]
+        spare = truth_spare(boxes, truth) if perfect_pairs else None
+        kept, kept_scores = demoting_nms(boxes, scores, demote, drop, RANK_FLOOR, spare)
         kept, kept_scores = kept[:RANK_LIMIT], kept_scores[:RANK_LIMIT]
-        xywh = [[x0, y0, x1 - x0, y1 - y0] for x0, y0, x1, y1 in boxes[kept].tolist()]
-        ranked.append(list(zip(xywh, kept_scores.tolist(), strict=True)))
+        ranked.append([(xywh[i], score) for i, score in zip(kept.tolist(),
+                                                            kept_scores.tolist(),
+                                                            strict=True)])
         truths.append(truth)
         ignored.append(slivers)
     per_scene = sum(len(r) for r in ranked) / max(len(ranked), 1)
@@ -109,15 +136,18 @@ def main() -> int:
         return 2
     objects = sum(len(truth) for _, _, truth, _ in frames)
     print(f"AP50 over {objects} objects in {len(frames)} scenes; {args.checkpoint}")
-    print(f"{'nms_iou':>8} {'nms_drop_iou':>13} {'AP50':>7} {'boxes/scene':>12}")
+    print(f"{'nms_iou':>8} {'nms_drop_iou':>13} {'AP50':>7} {'boxes/scene':>12} "
+          f"{'perfect pair check':>19}")
     shipped = (OPTION_DEFAULTS["nms_iou"], OPTION_DEFAULTS["nms_drop_iou"])
     for demote in args.demote:
         for drop in args.drop:
             if drop < demote:
                 continue  # the plugin refuses it: a box is demoted before it is dropped
             ap, per_scene = ap50(frames, demote, drop)
+            perfect, _ = ap50(frames, demote, drop, perfect_pairs=True)
             mark = "  (default)" if (demote, drop) == shipped else ""
-            print(f"{demote:8.2f} {drop:13.2f} {100 * ap:6.2f}% {per_scene:12.1f}{mark}")
+            print(f"{demote:8.2f} {drop:13.2f} {100 * ap:6.2f}% {per_scene:12.1f} "
+                  f"{100 * perfect:18.2f}%{mark}")
     return 0
 
 

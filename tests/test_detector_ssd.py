@@ -421,6 +421,35 @@ def test_nms_demotes_a_neighbour_in_a_pile_and_drops_a_second_box_on_one_object(
         SSDObjectnessDetector({"nms_drop_iou": 0.4})
 
 
+def test_nms_asks_about_the_boxes_it_would_drop_and_demotes_the_ones_spared() -> None:
+    boxes = torch.tensor([[0.0, 0.0, 10.0, 10.0],    # the best box
+                          [0.0, -2.9, 10.0, 7.1],    # an object beside it: IoU 0.55
+                          [0.5, 0.5, 10.5, 10.5],    # IoU 0.82: dropped, unless spared
+                          [1.0, 1.0, 11.0, 11.0],    # IoU 0.68, scored under the floor
+                          [30.0, 0.0, 40.0, 10.0]])  # far away
+    scores = torch.tensor([0.9, 0.8, 0.85, 0.05, 0.3])
+    asked = []
+
+    def spare_all(kept: int, weaker: torch.Tensor, kept_score: float,
+                  weaker_scores: torch.Tensor) -> torch.Tensor:
+        asked.append((kept, weaker.tolist(), kept_score, weaker_scores.tolist()))
+        return torch.ones(len(weaker), dtype=torch.bool)
+
+    kept, demoted = demoting_nms(boxes, scores, 0.5, 0.6, 0.1, spare_all)
+    # only the boxes over the drop overlap and over the floor are asked about
+    assert asked == [(0, [2], pytest.approx(0.9), [pytest.approx(0.85)])]
+    # spared, the nested box is demoted as the most overlapping pile neighbour would be
+    beside = float(box_iou(boxes[:1], boxes[1:2])[0, 0])
+    assert kept.tolist() == [0, 1, 2, 4]
+    assert demoted.tolist() == pytest.approx([0.9, 0.8 * (1 - beside), 0.85 * 0.4, 0.3],
+                                             abs=1e-6)
+    refused = demoting_nms(boxes, scores, 0.5, 0.6, 0.1,
+                           lambda kept, weaker, *_: torch.zeros(len(weaker), dtype=torch.bool))
+    plain = demoting_nms(boxes, scores, 0.5, 0.6, 0.1)
+    assert refused[0].tolist() == plain[0].tolist() == [0, 1, 4]
+    assert refused[1].tolist() == plain[1].tolist()
+
+
 def test_ap50_matches_the_hand_computed_example() -> None:
     truths = [[[0, 0, 10, 10], [20, 0, 10, 10]], [[0, 0, 10, 10]]]
     detections = [

@@ -13,6 +13,7 @@ coordinates appear only at the plugin boundary.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
 import torch
@@ -224,8 +225,12 @@ def nms(boxes: torch.Tensor, scores: torch.Tensor, iou_threshold: float) -> torc
     return demoting_nms(boxes, scores, iou_threshold, iou_threshold, -math.inf)[0]
 
 
+Spare = Callable[[int, torch.Tensor, float, torch.Tensor], torch.Tensor]
+
+
 def demoting_nms(boxes: torch.Tensor, scores: torch.Tensor, demote_iou: float,
-                 drop_iou: float, floor: float) -> tuple[torch.Tensor, torch.Tensor]:
+                 drop_iou: float, floor: float, spare: Spare | None = None
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
     """NMS that demotes before it drops (linear soft-NMS, Bodla et al. 2017, with a hard
     limit): taking the boxes best first, each one kept multiplies the score of every box
     overlapping it by more than `demote_iou` by (1 - IoU), and drops those overlapping it
@@ -236,7 +241,12 @@ def demoting_nms(boxes: torch.Tensor, scores: torch.Tensor, demote_iou: float,
 
     Only boxes kept earlier, hence scored higher than any box they demote, change a
     score, so boxes under a cut never change the ones above it: a lower `floor` only
-    adds boxes below the higher one's."""
+    adds boxes below the higher one's.
+
+    `spare(kept, weaker, kept_score, weaker_scores)`, given the index of the box just
+    kept and those (of `boxes`) it would drop that still score at least `floor`, says
+    which of them are other objects (the pair check, pairs.py): those are demoted at
+    `drop_iou` instead of dropped."""
     if boxes.numel() == 0:
         return torch.zeros(0, dtype=torch.long), torch.zeros(0)
     order = torch.argsort(scores, descending=True, stable=True)  # ties keep their order
@@ -254,6 +264,12 @@ def demoting_nms(boxes: torch.Tensor, scores: torch.Tensor, demote_iou: float,
         kept_scores.append(float(current[i]))
         open_[i] = False
         overlap = overlaps[i]
+        if spare is not None:
+            asked = torch.nonzero(open_ & (overlap > drop_iou) & (current >= floor)).flatten()
+            if len(asked):
+                other = spare(int(order[i]), order[asked], float(current[i]), current[asked])
+                overlap = overlap.clone()
+                overlap[asked[other]] = drop_iou  # a pile's neighbour: demoted, kept
         open_ &= overlap <= drop_iou
         current = torch.where(overlap > demote_iou, current * (1.0 - overlap), current)
     return order[torch.tensor(keep, dtype=torch.long)], torch.tensor(kept_scores)
