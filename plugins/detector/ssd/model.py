@@ -245,8 +245,9 @@ def demoting_nms(boxes: torch.Tensor, scores: torch.Tensor, demote_iou: float,
 
     `spare(kept, weaker, kept_score, weaker_scores)`, given the index of the box just
     kept and those (of `boxes`) it would drop that still score at least `floor`, says
-    which of them are other objects (the pair check, pairs.py): those are demoted at
-    `drop_iou` instead of dropped."""
+    which of them are other objects: those are demoted at `drop_iou` instead of dropped
+    (a judge of pairs; bench/nms_sweep.py answers it from the truth, to measure what
+    the drop costs)."""
     if boxes.numel() == 0:
         return torch.zeros(0, dtype=torch.long), torch.zeros(0)
     order = torch.argsort(scores, descending=True, stable=True)  # ties keep their order
