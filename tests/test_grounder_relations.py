@@ -47,6 +47,15 @@ SAYPICK = ROOT / ".venv" / "bin" / "saypick"
      "drop it into the left basket", "next_to",
      "pick up the toy that s in the lower right container and drop it into the left basket",
      "the cardboard box"),
+    # "stick" and "set" are the neighbour's nouns unless what a verb takes follows
+    ("transfer the domino near the pink glue stick to the far box", "next_to",
+     "transfer the domino to the far box", "the pink glue stick"),
+    ("the mug near the yellowish stick needs to go in the left box", "next_to",
+     "the mug needs to go in the left box", "the yellowish stick"),
+    ("grab the can next to the mug stick it in the left box", "next_to",
+     "grab the can stick it in the left box", "the mug"),
+    ("the box close to the pink box set inside the top-left tray", "next_to",
+     "the box set inside the top left tray", "the pink box"),
 ])
 def test_a_relation_is_read_with_its_neighbour_and_the_sentence_left_without_them(
         sentence: str, relation: str, rest: str, anchor: str) -> None:

@@ -79,6 +79,13 @@ ANCHOR_ENDS = frozenset({
     "must", "will", "could", "would", "lying", "sitting", "standing", "knocked",
     "if", "thanks", "thank", "ok", "okay", "transferred", "dropped", "moved", "placed",
     "relocated", "deposited", "tossed", "now", "for", "with"})
+# verbs among those that are also nouns ("the glue stick", "the chess set"): they end the
+# neighbour's phrase only before what a verb takes ("stick it in", "set inside the tray");
+# "the glue stick to the left box" reads as the noun
+NOUN_VERBS = frozenset({"stick", "set"})
+VERB_OBJECTS = frozenset({"it", "them", "this", "that", "these", "those", "the", "a", "an",
+                          "in", "into", "inside", "on", "onto", "at", "up", "down", "over",
+                          "off", "out", "back", "away", "there", "here"})
 # "near the top of the box", "by the left edge": a place in a box, not a neighbour
 PLACES = frozenset({"top", "bottom", "front", "back", "rear", "edge", "side", "left",
                     "right", "middle", "center", "centre", "corner", "upper", "lower",
@@ -135,7 +142,8 @@ def relation_phrase(sentence: str) -> RelationPhrase | None:
             end = start
             while end < len(tokens) and (tokens[end] not in ANCHOR_ENDS
                                          or _colour_pair_at(tokens, end)
-                                         or _band_at(tokens, end)):
+                                         or _band_at(tokens, end)
+                                         or _noun_at(tokens, start, end)):
                 end += 1
             end = _past_its_colour(tokens, end)
             anchor = tokens[start:end]
@@ -151,6 +159,13 @@ def relation_phrase(sentence: str) -> RelationPhrase | None:
 def _colour_pair_at(tokens: list[str], i: int) -> bool:
     """tokens[i] is the "and" of a colour pair: "the pink and purple box"."""
     return tokens[i] == "and" and any(_is_colour(w) for w in tokens[i + 1:i + 3])
+
+
+def _noun_at(tokens: list[str], start: int, i: int) -> bool:
+    """tokens[i], a verb that is also a noun, is the neighbour's noun: after a word of
+    the neighbour's and not before what a verb takes ("the purple glue stick and ...")."""
+    return (tokens[i] in NOUN_VERBS and i > start and tokens[i - 1] not in ARTICLES
+            and tokens[i + 1:i + 2] != [] and tokens[i + 1] not in VERB_OBJECTS)
 
 
 def _band_at(tokens: list[str], i: int) -> bool:
