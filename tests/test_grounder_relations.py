@@ -52,6 +52,8 @@ SAYPICK = ROOT / ".venv" / "bin" / "saypick"
      "transfer the domino to the far box", "the pink glue stick"),
     ("the mug near the yellowish stick needs to go in the left box", "next_to",
      "the mug needs to go in the left box", "the yellowish stick"),
+    ("into the left box with the can next to the glue stick", "next_to",
+     "into the left box with the can", "the glue stick"),
     ("grab the can next to the mug stick it in the left box", "next_to",
      "grab the can stick it in the left box", "the mug"),
     ("the box close to the pink box set inside the top-left tray", "next_to",

@@ -163,9 +163,10 @@ def _colour_pair_at(tokens: list[str], i: int) -> bool:
 
 def _noun_at(tokens: list[str], start: int, i: int) -> bool:
     """tokens[i], a verb that is also a noun, is the neighbour's noun: after a word of
-    the neighbour's and not before what a verb takes ("the purple glue stick and ...")."""
+    the neighbour's and not before what a verb takes ("the purple glue stick and ...",
+    "... next to the glue stick")."""
     return (tokens[i] in NOUN_VERBS and i > start and tokens[i - 1] not in ARTICLES
-            and tokens[i + 1:i + 2] != [] and tokens[i + 1] not in VERB_OBJECTS)
+            and (i + 1 == len(tokens) or tokens[i + 1] not in VERB_OBJECTS))
 
 
 def _band_at(tokens: list[str], i: int) -> bool:
