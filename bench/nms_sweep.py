@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -92,13 +93,13 @@ def truth_spare(boxes: torch.Tensor, truth: list) -> Spare:
 
 
 def ap50(frames: list[Frame], demote: float, drop: float,
-         perfect_pairs: bool = False) -> tuple[float, float]:
-    """AP50 and boxes per scene with the demoting NMS at (demote, drop); with
-    `perfect_pairs`, the truth spares the boxes on other objects (truth_spare)."""
+         judge: Callable[[int], Spare] | None = None) -> tuple[float, float]:
+    """AP50 and boxes per scene with the demoting NMS at (demote, drop); with `judge`,
+    frame k's dropped pairs are judged by judge(k) (truth_spare: a perfect judge)."""
     ranked, truths, ignored = [], [], []
-    for boxes, scores, truth, slivers in frames:
+    for k, (boxes, scores, truth, slivers) in enumerate(frames):
         xywh = [[x0, y0, x1 - x0, y1 - y0] for x0, y0, x1, y1 in boxes.tolist()]
-        spare = truth_spare(boxes, truth) if perfect_pairs else None
+        spare = None if judge is None else judge(k)
         kept, kept_scores = demoting_nms(boxes, scores, demote, drop, RANK_FLOOR, spare)
         kept, kept_scores = kept[:RANK_LIMIT], kept_scores[:RANK_LIMIT]
         ranked.append([(xywh[i], score) for i, score in zip(kept.tolist(),
@@ -144,7 +145,8 @@ def main() -> int:
             if drop < demote:
                 continue  # the plugin refuses it: a box is demoted before it is dropped
             ap, per_scene = ap50(frames, demote, drop)
-            perfect, _ = ap50(frames, demote, drop, perfect_pairs=True)
+            perfect, _ = ap50(frames, demote, drop,
+                              lambda k: truth_spare(frames[k][0], frames[k][2]))
             mark = "  (default)" if (demote, drop) == shipped else ""
             print(f"{demote:8.2f} {drop:13.2f} {100 * ap:6.2f}% {per_scene:12.1f} "
                   f"{100 * perfect:18.2f}%{mark}")

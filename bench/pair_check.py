@@ -35,10 +35,13 @@ from torch.nn import functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+# the sweep's frames, AP50 and perfect judge (this script runs from bench/, beside it)
+from nms_sweep import Frame, truth_spare  # noqa: E402
+from nms_sweep import ap50 as sweep_ap50  # noqa: E402
+
 from orchestrator.app import build_plugins  # noqa: E402
 from orchestrator.errors import SaypickError  # noqa: E402
 from orchestrator.evaluation import (  # noqa: E402
-    IOU_RIGHT,
     capture,
     detection_truth,
     eval_config,
@@ -46,7 +49,7 @@ from orchestrator.evaluation import (  # noqa: E402
     load_scenarios,
 )
 from orchestrator.progress import ProgressBar  # noqa: E402
-from plugins.detector.ssd import OPTION_DEFAULTS, RANK_FLOOR, RANK_LIMIT  # noqa: E402
+from plugins.detector.ssd import OPTION_DEFAULTS, RANK_FLOOR  # noqa: E402
 from plugins.detector.ssd.detect import (  # noqa: E402
     LoadedDetector,
     depth_tensor,
@@ -54,8 +57,7 @@ from plugins.detector.ssd.detect import (  # noqa: E402
     predict,
     standardized_input,
 )
-from plugins.detector.ssd.metrics import average_precision  # noqa: E402
-from plugins.detector.ssd.model import aligned_iou, box_iou, demoting_nms  # noqa: E402
+from plugins.detector.ssd.model import Spare, aligned_iou, demoting_nms  # noqa: E402
 from training.generate import read_depth, scene_records  # noqa: E402
 from training.instructions import MIN_VISIBLE_PX_512  # noqa: E402
 
@@ -66,10 +68,13 @@ THRESHOLDS = (0.5, 0.7, 0.8, 0.9)
 @dataclass
 class Scene:
     image: torch.Tensor  # the detector's standardized input (1, C, S, S)
-    boxes: torch.Tensor  # its boxes before NMS, normalised xyxy, best first
-    scores: torch.Tensor
-    truth: torch.Tensor  # the objects AP50 counts, normalised xyxy
-    slivers: torch.Tensor  # the ones it ignores
+    # nms_sweep's frame in normalised units: the boxes before NMS (xyxy, best first),
+    # their scores, the objects AP50 counts and the slivers it ignores ([x, y, w, h])
+    frame: Frame
+
+    @property
+    def boxes(self) -> torch.Tensor:
+        return self.frame[0]
 
 
 def read(detector: LoadedDetector, rgb, depth, objects: list, slivers: list,  # type: ignore[no-untyped-def]
@@ -82,10 +87,9 @@ def read(detector: LoadedDetector, rgb, depth, objects: list, slivers: list,  # 
     boxes, scores = predict(detector.model.read_standardized, detector.anchor_boxes, image,
                             RANK_FLOOR, 1.0, 10**6, drop_iou=1.0)[0]
 
-    def normalised(rows: list) -> torch.Tensor:
-        return torch.tensor([[x / width, y / height, (x + w) / width, (y + h) / height]
-                             for x, y, w, h in rows], dtype=torch.float32).reshape(-1, 4)
-    return Scene(image, boxes, scores, normalised(objects), normalised(slivers))
+    def normalised(rows: list) -> list[list[float]]:
+        return [[x / width, y / height, w / width, h / height] for x, y, w, h in rows]
+    return Scene(image, (boxes, scores, normalised(objects), normalised(slivers)))
 
 
 def generated_scenes(detector: LoadedDetector, folder: Path) -> list[Scene]:
@@ -181,30 +185,22 @@ def pair_inputs(scene: Scene, kept: torch.Tensor, weaker: torch.Tensor,
     return torch.cat([pixels, mask(a), mask(b)], 1), geometry
 
 
-def truth_objects(scene: Scene) -> torch.Tensor:
-    """Per box, the object it overlaps most at IoU >= 0.5, or -1."""
-    if len(scene.truth) == 0 or len(scene.boxes) == 0:
-        return torch.full((len(scene.boxes),), -1)
-    overlap, which = box_iou(scene.boxes, scene.truth).max(1)
-    return torch.where(overlap >= IOU_RIGHT, which, torch.full_like(which, -1))
-
-
 def questions(scene: Scene, negatives: int, drop: float, generator: torch.Generator
               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The pairs NMS asks about in a scene (sparing what the truth says to), answered:
     every "two objects" pair and `negatives` "one object" pairs per such pair."""
-    objects = truth_objects(scene)
+    boxes, scores, truth, _ = scene.frame
+    perfect = truth_spare(boxes, truth)
     asked: list[tuple[int, int, float, float, bool]] = []
 
     def truth_says(kept: int, weaker: torch.Tensor, kept_score: float,
                    weaker_scores: torch.Tensor) -> torch.Tensor:
-        other = (objects[weaker] >= 0) & (objects[weaker] != objects[kept])
+        other = perfect(kept, weaker, kept_score, weaker_scores)
         asked.extend((kept, j, kept_score, s, o) for j, s, o in
                      zip(weaker.tolist(), weaker_scores.tolist(), other.tolist(), strict=True))
         return other
 
-    demoting_nms(scene.boxes, scene.scores, OPTION_DEFAULTS["nms_iou"], drop, RANK_FLOOR,
-                 truth_says)
+    demoting_nms(boxes, scores, OPTION_DEFAULTS["nms_iou"], drop, RANK_FLOOR, truth_says)
     yes = [q for q in asked if q[4]]
     no = [q for q in asked if not q[4]]
     if not yes and not no:
@@ -222,25 +218,22 @@ def questions(scene: Scene, negatives: int, drop: float, generator: torch.Genera
 
 def ap50(scenes: list[Scene], drop: float, model: PairNet | None = None,
          threshold: float = 0.5) -> float:
-    """AP50 over the scenes, the check (model, threshold) judging the pairs NMS meets."""
-    ranked, truths, ignored = [], [], []
-    for scene in scenes:
+    """AP50 over the scenes (nms_sweep's), the check (model, threshold) judging the
+    pairs NMS meets."""
+    def judge(k: int) -> Spare:
+        scene = scenes[k]
+
+        @torch.no_grad()
         def judged(kept: int, weaker: torch.Tensor, kept_score: float,
-                   weaker_scores: torch.Tensor, scene: Scene = scene) -> torch.Tensor:
+                   weaker_scores: torch.Tensor) -> torch.Tensor:
             crops, geometry = pair_inputs(scene, torch.full_like(weaker, kept), weaker,
                                           torch.full((len(weaker),), kept_score),
                                           weaker_scores)
             return torch.sigmoid(model(crops, geometry)) > threshold
-        with torch.no_grad():
-            kept, scores = demoting_nms(scene.boxes, scene.scores, OPTION_DEFAULTS["nms_iou"],
-                                        drop, RANK_FLOOR, None if model is None else judged)
-        kept, scores = kept[:RANK_LIMIT], scores[:RANK_LIMIT]
-        xywh = [[x0, y0, x1 - x0, y1 - y0] for x0, y0, x1, y1 in scene.boxes[kept].tolist()]
-        ranked.append(list(zip(xywh, scores.tolist(), strict=True)))
-        truths.append([[x0, y0, x1 - x0, y1 - y0] for x0, y0, x1, y1 in scene.truth.tolist()])
-        ignored.append([[x0, y0, x1 - x0, y1 - y0]
-                        for x0, y0, x1, y1 in scene.slivers.tolist()])
-    return average_precision(ranked, truths, IOU_RIGHT, ignored=ignored)
+        return judged
+
+    return sweep_ap50([scene.frame for scene in scenes], OPTION_DEFAULTS["nms_iou"], drop,
+                      None if model is None else judge)[0]
 
 
 def train(pairs: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
