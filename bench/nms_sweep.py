@@ -10,11 +10,13 @@ the same ground-truth boxes, the same slivers ignored, the same 300 boxes at mos
     python bench/nms_sweep.py SCENARIO... [--demote 0.45 0.5 0.55] [--drop 0.6 0.65 0.7]
 
 Prints AP50 and boxes per scene for every `nms_iou` (demote) / `nms_drop_iou` (drop)
-pair, the configured pair marked (docs/detector.md, "Demoted, not dropped"), and beside
-it the AP50 a perfect pair check would reach: every box NMS drops for a kept box
-although it lies on another object (IoU >= 0.5 with an object other than the one the
-kept box overlaps most) demoted instead, as a pile's neighbour is. No detector can
-know the truth; the column says how much AP50 the dropping costs (docs/detector.md,
+pair, the configured pair marked (docs/detector.md, "Demoted, not dropped"), with the
+plugin's `nms_keep_beneath` (the object beneath a kept box demoted, not dropped:
+`beneath_spare`), then the AP50 without it (every box over the drop dropped) and the
+AP50 a perfect pair check would reach: every box NMS drops for a kept box although it
+lies on another object (IoU >= 0.5 with an object other than the one the kept box
+overlaps most) demoted instead, as a pile's neighbour is. No detector can know the
+truth; the last column says how much AP50 the dropping costs (docs/detector.md,
 "Objects lost to the drop").
 """
 
@@ -43,7 +45,7 @@ from orchestrator.progress import ProgressBar  # noqa: E402
 from plugins.detector.ssd import OPTION_DEFAULTS, RANK_FLOOR, RANK_LIMIT  # noqa: E402
 from plugins.detector.ssd.detect import LoadedDetector  # noqa: E402
 from plugins.detector.ssd.metrics import average_precision  # noqa: E402
-from plugins.detector.ssd.model import Spare, box_iou, demoting_nms  # noqa: E402
+from plugins.detector.ssd.model import Spare, beneath_spare, box_iou, demoting_nms  # noqa: E402
 
 Frame = tuple[torch.Tensor, torch.Tensor, list, list]  # xyxy boxes, scores, truth, slivers
 
@@ -93,13 +95,16 @@ def truth_spare(boxes: torch.Tensor, truth: list) -> Spare:
 
 
 def ap50(frames: list[Frame], demote: float, drop: float,
-         judge: Callable[[int], Spare] | None = None) -> tuple[float, float]:
+         judge: Callable[[int], Spare] | None = None,
+         keep_beneath: bool = False) -> tuple[float, float]:
     """AP50 and boxes per scene with the demoting NMS at (demote, drop); with `judge`,
-    frame k's dropped pairs are judged by judge(k) (truth_spare: a perfect judge)."""
+    frame k's dropped pairs are judged by judge(k) (truth_spare: a perfect judge),
+    otherwise with `keep_beneath` by their shapes, as the plugin's `nms_keep_beneath`."""
     ranked, truths, ignored = [], [], []
     for k, (boxes, scores, truth, slivers) in enumerate(frames):
         xywh = [[x0, y0, x1 - x0, y1 - y0] for x0, y0, x1, y1 in boxes.tolist()]
-        spare = None if judge is None else judge(k)
+        spare = (judge(k) if judge is not None
+                 else beneath_spare(boxes) if keep_beneath else None)
         kept, kept_scores = demoting_nms(boxes, scores, demote, drop, RANK_FLOOR, spare)
         kept, kept_scores = kept[:RANK_LIMIT], kept_scores[:RANK_LIMIT]
         ranked.append([(xywh[i], score) for i, score in zip(kept.tolist(),
@@ -137,19 +142,21 @@ def main() -> int:
         return 2
     objects = sum(len(truth) for _, _, truth, _ in frames)
     print(f"AP50 over {objects} objects in {len(frames)} scenes; {args.checkpoint}")
+    beneath = OPTION_DEFAULTS["nms_keep_beneath"]
     print(f"{'nms_iou':>8} {'nms_drop_iou':>13} {'AP50':>7} {'boxes/scene':>12} "
-          f"{'perfect pair check':>19}")
+          f"{'all dropped':>12} {'perfect pair check':>19}")
     shipped = (OPTION_DEFAULTS["nms_iou"], OPTION_DEFAULTS["nms_drop_iou"])
     for demote in args.demote:
         for drop in args.drop:
             if drop < demote:
                 continue  # the plugin refuses it: a box is demoted before it is dropped
-            ap, per_scene = ap50(frames, demote, drop)
+            ap, per_scene = ap50(frames, demote, drop, keep_beneath=beneath)
+            dropped, _ = ap50(frames, demote, drop)
             perfect, _ = ap50(frames, demote, drop,
                               lambda k: truth_spare(frames[k][0], frames[k][2]))
             mark = "  (default)" if (demote, drop) == shipped else ""
             print(f"{demote:8.2f} {drop:13.2f} {100 * ap:6.2f}% {per_scene:12.1f} "
-                  f"{100 * perfect:18.2f}%{mark}")
+                  f"{100 * dropped:11.2f}% {100 * perfect:18.2f}%{mark}")
     return 0
 
 

@@ -16,7 +16,8 @@ and scores. A box it judges another object's is demoted as a pile's neighbour (t
 Trains on `DATA/train/` (every "two objects" pair and `--negatives` "one object" pairs
 per such pair, drawn at random), holds out its last tenth, prints the held-out pairs'
 precision and recall per epoch and AP50 without and with the check at each threshold
-on the held-out scenes and on the scenario files given.
+on the held-out scenes and on the scenario files given. "Without" drops every box over
+the drop, as the plugin did before `nms_keep_beneath`; the check replaces that rule.
 """
 
 from __future__ import annotations

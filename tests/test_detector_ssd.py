@@ -36,6 +36,7 @@ from plugins.detector.ssd.model import (
     DetectorConfig,
     SSDObjectness,
     anchors,
+    beneath_spare,
     box_iou,
     cxcywh_to_xyxy,
     decode,
@@ -258,8 +259,10 @@ def test_init_starts_a_new_run_from_a_detectors_weights_at_another_size(
                            progress=False), log=lambda _: None)
 
 
-def _frame(data_root: Path) -> CameraFrame:
-    record = json.loads(next((data_root / "train").glob("train-*.json")).read_text())
+def _frame(data_root: Path, name: str | None = None) -> CameraFrame:
+    path = (data_root / "train" / name if name
+            else next((data_root / "train").glob("train-*.json")))
+    record = json.loads(path.read_text())
     bgr = cv2.imread(str(data_root / "train" / record["image"]))
     height, width = bgr.shape[:2]
     cam = record["camera"]
@@ -450,6 +453,49 @@ def test_nms_asks_about_the_boxes_it_would_drop_and_demotes_the_ones_spared() ->
     assert refused[1].tolist() == plain[1].tolist()
 
 
+def test_the_box_of_an_object_beneath_a_kept_one_is_demoted_and_a_second_box_dropped(
+        ) -> None:
+    # a block lying on a carton of about its size: the carton shows around it, so its box
+    # frames the block's and overlaps it by 0.64, over the drop
+    boxes = torch.tensor([[30.0, 30.0, 50.0, 50.0],    # the block, best
+                          [28.0, 28.0, 53.0, 53.0],    # the carton: 1.56 times the area
+                          [29.0, 29.0, 51.8, 51.8],    # the block again, a little loose
+                          [32.0, 33.0, 52.0, 53.0]])   # the block again, shifted
+    scores = torch.tensor([0.9, 0.7, 0.8, 0.6])
+    overlaps = box_iou(boxes[:1], boxes)[0]
+    assert overlaps[1:].min() > 0.6  # every one over the drop: plain demoting NMS drops all
+    assert demoting_nms(boxes, scores, 0.5, 0.6, 0.1)[0].tolist() == [0]
+    kept, demoted = demoting_nms(boxes, scores, 0.5, 0.6, 0.1, beneath_spare(boxes))
+    assert kept.tolist() == [0, 1]
+    assert demoted.tolist() == pytest.approx([0.9, 0.7 * 0.4], abs=1e-6)
+    # it answers for the pair, not for the order: a smaller box under a larger kept one
+    # is a second box, never an object beneath
+    assert not beneath_spare(boxes)(1, torch.tensor([0]), 0.7, torch.tensor([0.9])).any()
+
+
+def _read(detector: LoadedDetector, frame: CameraFrame, keep_beneath: bool) -> list[float]:
+    found = detector.detect(frame.rgb, ssd_plugin.RANK_FLOOR, 0.5, ssd_plugin.RANK_LIMIT,
+                            depth=frame.depth, drop_iou=0.6, keep_beneath=keep_beneath)
+    return [v for b, s in found for v in (b[0], b[1], s)]
+
+
+def _ranked(options: dict, frame: CameraFrame) -> list[float]:
+    return [v for d in SSDObjectnessDetector(options).detector_rank(frame=frame)
+            for v in (d.box.x, d.box.y, d.score)]
+
+
+def test_keep_beneath_is_the_plugins_default_and_can_be_turned_off(data_root: Path) -> None:
+    detector = SSDObjectnessDetector().detector
+    differs = 0
+    for record in sorted((data_root / "train").glob("train-*.json")):
+        frame = _frame(data_root, record.name)
+        kept, dropped = _read(detector, frame, True), _read(detector, frame, False)
+        assert _ranked({}, frame) == pytest.approx(kept)
+        assert _ranked({"nms_keep_beneath": False}, frame) == pytest.approx(dropped)
+        differs += kept != dropped
+    assert differs  # generated piles hold objects on objects of about their size
+
+
 def test_ap50_matches_the_hand_computed_example() -> None:
     truths = [[[0, 0, 10, 10], [20, 0, 10, 10]], [[0, 0, 10, 10]]]
     detections = [
@@ -478,12 +524,14 @@ def test_a_missing_checkpoint_says_how_to_train_one(tmp_path: Path) -> None:
 def test_unknown_or_bad_options_are_refused(trained: Path) -> None:
     with pytest.raises(ValueError, match="unknown option 'threshold'.*allowed: checkpoint, "
                                          "flip, max_detections, nms_drop_iou, nms_iou, "
-                                         "score_threshold"):
+                                         "nms_keep_beneath, score_threshold"):
         SSDObjectnessDetector({"threshold": 0.5})
     with pytest.raises(ValueError, match="'nms_iou' must be a number in"):
         SSDObjectnessDetector({"checkpoint": str(trained), "nms_iou": 1.5})
     with pytest.raises(ValueError, match="'flip' must be true or false, not 'yes'"):
         SSDObjectnessDetector({"checkpoint": str(trained), "flip": "yes"})
+    with pytest.raises(ValueError, match="'nms_keep_beneath' must be true or false, not 1"):
+        SSDObjectnessDetector({"checkpoint": str(trained), "nms_keep_beneath": 1})
 
 
 def test_with_flip_a_mirrored_picture_gets_the_mirrored_boxes(data_root: Path) -> None:

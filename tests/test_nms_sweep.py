@@ -28,18 +28,18 @@ def test_the_default_row_is_the_ap50_saypick_eval_measures(tmp_path: Path) -> No
                             "--drop", "0.4", "0.6", "0.65"], capture_output=True, text=True,
                            cwd=ROOT, timeout=300)
     assert swept.returncode == 0, swept.stderr
-    rows = re.findall(r"^\s+(\S+)\s+(\S+)\s+(\S+)%\s+(\S+)\s+(\S+)%(.*)$", swept.stdout,
-                      re.MULTILINE)
+    rows = re.findall(r"^\s+(\S+)\s+(\S+)\s+(\S+)%\s+(\S+)\s+(\S+)%\s+(\S+)%(.*)$",
+                      swept.stdout, re.MULTILINE)
     # a drop under the demotion is what the plugin refuses: no row for it
     assert [(demote, drop) for demote, drop, *_ in rows] == [("0.50", "0.60"), ("0.50", "0.65")]
-    default = [row for row in rows if "(default)" in row[5]]
+    default = [row for row in rows if "(default)" in row[6]]
     assert len(default) == 1
     ap = json.loads(out_json.read_text())["detection_ap50"]
     assert float(default[0][2]) == pytest.approx(100 * ap, abs=0.01)
     assert ap < 1.0  # the example piles are not all found first: a figure that can move
     # a box on a pile's second object is dropped for the box on the first: the truth,
     # sparing it, finds that object too
-    assert float(default[0][4]) > float(default[0][2])
+    assert float(default[0][5]) > float(default[0][2])
 
 
 def test_an_overlap_outside_0_to_1_is_refused_by_name() -> None:

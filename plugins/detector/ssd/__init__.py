@@ -12,6 +12,9 @@ default) also reads the frame's depth map, as a height above the scene's floor. 
 * `nms_drop_iou` — overlap above which it is dropped instead (default 0.6; equal to
   `nms_iou`, plain NMS): objects in a pile overlap by 0.5-0.6, second boxes on one
   object by more (docs/detector.md);
+* `nms_keep_beneath` — a box over the drop that holds the kept box and is half as large
+  again is the object it lies on, demoted rather than dropped (default true;
+  docs/detector.md, "The object beneath");
 * `max_detections` — at most this many boxes, best first (default 100);
 * `flip` — also read the mirror image and average every anchor's two boxes and scores
   (default false; true doubles the detector's time).
@@ -45,6 +48,9 @@ OPTION_DEFAULTS: dict[str, Any] = {
     # Between the two overlaps a box is demoted, not dropped: a pile's objects keep their
     # boxes, lower in the ranking (public AP50 98.5% against 98.1%; docs/detector.md).
     "nms_drop_iou": 0.6,
+    # An object lying on another of its size leaves a box that frames its own and overlaps
+    # it by 0.6-0.67: kept, the public AP50 reaches 98.6% (docs/detector.md).
+    "nms_keep_beneath": True,
     "max_detections": 100,
     # Also read the mirror image and average every anchor's two readings: better-placed
     # boxes (AP50 +0.5 on val) for twice the detector's time, and on the generated splits
@@ -77,6 +83,7 @@ class SSDObjectnessDetector:
                              f">= 1, not {limit!r}")
         self.max_detections = limit
         self.flip = flag_option(owner, options, OPTION_DEFAULTS, "flip")
+        self.keep_beneath = flag_option(owner, options, OPTION_DEFAULTS, "nms_keep_beneath")
         self.checkpoint = file_option(owner, options, OPTION_DEFAULTS, "checkpoint")
         if not self.checkpoint.is_file():
             raise ValueError(f"ssd-objectness detector: no checkpoint at {self.checkpoint}; "
@@ -102,7 +109,8 @@ class SSDObjectnessDetector:
     def _boxes(self, frame: CameraFrame, threshold: float, limit: int) -> list[Detection]:
         found = self.detector.detect(frame.rgb, threshold, self.nms_iou, limit,
                                      depth=frame.depth, flip=self.flip,
-                                     drop_iou=self.nms_drop_iou)
+                                     drop_iou=self.nms_drop_iou,
+                                     keep_beneath=self.keep_beneath)
         return [Detection(box=BBox(*box), score=score) for box, score in found]
 
 

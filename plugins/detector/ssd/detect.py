@@ -20,6 +20,7 @@ from plugins.detector.ssd.model import (
     DetectorConfig,
     SSDObjectness,
     anchors,
+    beneath_spare,
     cxcywh_to_xyxy,
     decode,
     demoting_nms,
@@ -94,6 +95,7 @@ def predict(
     max_detections: int,
     mirror: torch.Tensor | None = None,
     drop_iou: float | None = None,
+    keep_beneath: bool = False,
 ) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """Network input (N, C, S, S) -> per image (xyxy normalised boxes, scores), best first,
     after thresholding, NMS and the cap. `network`: the model, given network_input(), or
@@ -101,7 +103,10 @@ def predict(
 
     With `mirror` (mirrored_anchors of the model's config), each image is also read
     flipped left-right, and every anchor's box and objectness are the mean of its own and
-    its mirror anchor's in the flipped reading: two looks at every object."""
+    its mirror anchor's in the flipped reading: two looks at every object.
+
+    With `keep_beneath`, a box over the drop that holds the kept box and is half as large
+    again is the object beneath it, demoted instead (beneath_spare)."""
     if mirror is None:
         offsets, logits = network(images)
         scores = torch.softmax(logits.float(), -1)[..., 1].cpu()
@@ -132,7 +137,8 @@ def predict(
         b, s = b[real], s[real]
         # overlaps between nms_iou and drop_iou demote rather than drop; None: plain NMS
         drop = nms_iou if drop_iou is None else max(drop_iou, nms_iou)
-        kept, kept_scores = demoting_nms(b, s, nms_iou, drop, score_threshold)
+        spare = beneath_spare(b) if keep_beneath else None
+        kept, kept_scores = demoting_nms(b, s, nms_iou, drop, score_threshold, spare)
         out.append((b[kept[:max_detections]], kept_scores[:max_detections]))
     return out
 
@@ -174,11 +180,13 @@ class LoadedDetector:
                max_detections: int = DEFAULTS["max_detections"],
                depth: np.ndarray | None = None,
                flip: bool = DEFAULTS["flip"],
-               drop_iou: float | None = None) -> list[tuple[list[float], float]]:
+               drop_iou: float | None = None,
+               keep_beneath: bool = False) -> list[tuple[list[float], float]]:
         """Boxes [x, y, w, h] in the pixels of `rgb`, with their objectness, best first.
         `depth` ((H, W) metres) is required by an RGB-D checkpoint, ignored otherwise;
         `flip` also reads the mirror image and averages the two (see predict);
-        `drop_iou` above `nms_iou`: overlaps between the two demote (demoting_nms)."""
+        `drop_iou` above `nms_iou`: overlaps between the two demote (demoting_nms);
+        `keep_beneath`: the object beneath a kept box is demoted, not dropped (predict)."""
         height, width = rgb.shape[:2]
         side = self.config.image_size
         heights = None
@@ -191,7 +199,7 @@ class LoadedDetector:
         mirror = self.mirror if flip else None
         boxes, scores = predict(self.model.read_standardized, self.anchor_boxes,
                                 image.to(self.device), score_threshold, nms_iou,
-                                max_detections, mirror, drop_iou)[0]
+                                max_detections, mirror, drop_iou, keep_beneath)[0]
         scale = torch.tensor([width, height, width, height], dtype=torch.float32)
         pixels = (boxes * scale).tolist()
         return [([x0, y0, x1 - x0, y1 - y0], float(score))

@@ -246,8 +246,9 @@ def demoting_nms(boxes: torch.Tensor, scores: torch.Tensor, demote_iou: float,
     `spare(kept, weaker, kept_score, weaker_scores)`, given the index of the box just
     kept and those (of `boxes`) it would drop that still score at least `floor`, says
     which of them are other objects: those are demoted at `drop_iou` instead of dropped
-    (a judge of pairs; bench/nms_sweep.py answers it from the truth, to measure what
-    the drop costs)."""
+    (a judge of pairs: beneath_spare answers it from the boxes' shapes, the plugin's
+    `nms_keep_beneath`; bench/nms_sweep.py from the truth, to measure what the drop
+    costs). A judge that reads each pair alone keeps the property above."""
     if boxes.numel() == 0:
         return torch.zeros(0, dtype=torch.long), torch.zeros(0)
     order = torch.argsort(scores, descending=True, stable=True)  # ties keep their order
@@ -274,3 +275,29 @@ def demoting_nms(boxes: torch.Tensor, scores: torch.Tensor, demote_iou: float,
         open_ &= overlap <= drop_iou
         current = torch.where(overlap > demote_iou, current * (1.0 - overlap), current)
     return order[torch.tensor(keep, dtype=torch.long)], torch.tensor(kept_scores)
+
+
+# An object lying on another of about its size hides the middle of the one beneath,
+# whose visible pixels frame the top one: its box holds the top one's and is larger by
+# half or more, so the two overlap by 0.6-0.67, just over the drop. A second box on the
+# top object that large would be placed badly, and the objectness, trained on IoU
+# targets, scores such boxes low. Measured in docs/detector.md ("The object beneath").
+BENEATH_COVER = 0.9   # least share of the kept box's area inside the weaker box
+BENEATH_LARGER = 1.5  # least area of the weaker box, in kept boxes
+
+
+def beneath_spare(boxes: torch.Tensor, cover: float = BENEATH_COVER,
+                  larger: float = BENEATH_LARGER) -> Spare:
+    """demoting_nms's `spare` from the boxes' shapes alone (xyxy `boxes`, those given to
+    demoting_nms): a weaker box that holds at least `cover` of the kept box's area and
+    is at least `larger` times as large is the object beneath it, demoted, not dropped."""
+    area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
+
+    def spare(kept: int, weaker: torch.Tensor, kept_score: float,
+              weaker_scores: torch.Tensor) -> torch.Tensor:
+        top, under = boxes[kept], boxes[weaker]
+        wide = (torch.minimum(under[:, 2], top[2]) - torch.maximum(under[:, 0], top[0]))
+        tall = (torch.minimum(under[:, 3], top[3]) - torch.maximum(under[:, 1], top[1]))
+        inside = wide.clamp(min=0.0) * tall.clamp(min=0.0)
+        return (area[weaker] >= larger * area[kept]) & (inside >= cover * area[kept])
+    return spare
