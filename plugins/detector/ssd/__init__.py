@@ -48,8 +48,9 @@ OPTION_DEFAULTS: dict[str, Any] = {
     # Between the two overlaps a box is demoted, not dropped: a pile's objects keep their
     # boxes, lower in the ranking (public AP50 98.5% against 98.1%; docs/detector.md).
     "nms_drop_iou": 0.6,
-    # An object lying on another of its size leaves a box that frames its own and overlaps
-    # it by 0.6-0.67: kept, the public AP50 reaches 98.6% (docs/detector.md).
+    # An object under another of about its size shows around it: its box frames the top
+    # one's, overlapping it by 0.6-0.67. Kept, the public AP50 reaches 98.6% and the
+    # generated splits stay level (docs/detector.md).
     "nms_keep_beneath": True,
     "max_detections": 100,
     # Also read the mirror image and average every anchor's two readings: better-placed
