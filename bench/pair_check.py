@@ -58,7 +58,12 @@ from plugins.detector.ssd.detect import (  # noqa: E402
     predict,
     standardized_input,
 )
-from plugins.detector.ssd.model import Spare, aligned_iou, demoting_nms  # noqa: E402
+from plugins.detector.ssd.model import (  # noqa: E402
+    Spare,
+    aligned_intersection,
+    aligned_iou,
+    demoting_nms,
+)
 from training.generate import read_depth, scene_records  # noqa: E402
 from training.instructions import MIN_VISIBLE_PX_512  # noqa: E402
 
@@ -175,8 +180,7 @@ def pair_inputs(scene: Scene, kept: torch.Tensor, weaker: torch.Tensor,
 
     sides_a = (a[:, 2:] - a[:, :2]).clamp_min(1e-4)
     sides_b = (b[:, 2:] - b[:, :2]).clamp_min(1e-4)
-    inter = (torch.minimum(a[:, 2:], b[:, 2:]) - torch.maximum(a[:, :2], b[:, :2])
-             ).clamp_min(0).prod(1)
+    inter = aligned_intersection(a, b)
     area_a, area_b = sides_a.prod(1), sides_b.prod(1)
     geometry = torch.stack([aligned_iou(a, b), inter / area_a, inter / area_b,
                             torch.log(area_b / area_a),

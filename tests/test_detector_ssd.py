@@ -479,19 +479,20 @@ def _read(detector: LoadedDetector, frame: CameraFrame, keep_beneath: bool) -> l
     return [v for b, s in found for v in (b[0], b[1], s)]
 
 
-def _ranked(options: dict, frame: CameraFrame) -> list[float]:
-    return [v for d in SSDObjectnessDetector(options).detector_rank(frame=frame)
-            for v in (d.box.x, d.box.y, d.score)]
+def _ranked(plugin: SSDObjectnessDetector, frame: CameraFrame) -> list[float]:
+    return [v for d in plugin.detector_rank(frame=frame) for v in (d.box.x, d.box.y, d.score)]
 
 
 def test_keep_beneath_is_the_plugins_default_and_can_be_turned_off(data_root: Path) -> None:
-    detector = SSDObjectnessDetector().detector
+    default = SSDObjectnessDetector()
+    off = SSDObjectnessDetector({"nms_keep_beneath": False})
     differs = 0
     for record in sorted((data_root / "train").glob("train-*.json")):
         frame = _frame(data_root, record.name)
-        kept, dropped = _read(detector, frame, True), _read(detector, frame, False)
-        assert _ranked({}, frame) == pytest.approx(kept)
-        assert _ranked({"nms_keep_beneath": False}, frame) == pytest.approx(dropped)
+        kept = _read(default.detector, frame, True)
+        dropped = _read(default.detector, frame, False)
+        assert _ranked(default, frame) == pytest.approx(kept)
+        assert _ranked(off, frame) == pytest.approx(dropped)
         differs += kept != dropped
     assert differs  # generated piles hold objects on objects of about their size
 

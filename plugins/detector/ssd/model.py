@@ -188,13 +188,22 @@ def xyxy_to_cxcywh(boxes: torch.Tensor) -> torch.Tensor:
     return torch.cat([(boxes[..., :2] + boxes[..., 2:]) / 2, boxes[..., 2:] - boxes[..., :2]], -1)
 
 
-def aligned_iou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """IoU of xyxy boxes taken in pairs along broadcastable (..., 4) shapes -> (...)."""
-    area_a = (a[..., 2:] - a[..., :2]).clamp(min=0).prod(-1)
-    area_b = (b[..., 2:] - b[..., :2]).clamp(min=0).prod(-1)
+def box_area(boxes: torch.Tensor) -> torch.Tensor:
+    """Area of xyxy boxes (..., 4) -> (...); an inverted box has none."""
+    return (boxes[..., 2:] - boxes[..., :2]).clamp(min=0).prod(-1)
+
+
+def aligned_intersection(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Area shared by xyxy boxes taken in pairs along broadcastable (..., 4) shapes."""
     lt = torch.maximum(a[..., :2], b[..., :2])
     rb = torch.minimum(a[..., 2:], b[..., 2:])
-    inter = (rb - lt).clamp(min=0).prod(-1)
+    return (rb - lt).clamp(min=0).prod(-1)
+
+
+def aligned_iou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """IoU of xyxy boxes taken in pairs along broadcastable (..., 4) shapes -> (...)."""
+    area_a, area_b = box_area(a), box_area(b)
+    inter = aligned_intersection(a, b)
     union = area_a + area_b - inter
     return torch.where(union > 0, inter / union.clamp(min=1e-12), torch.zeros_like(inter))
 
@@ -291,13 +300,10 @@ def beneath_spare(boxes: torch.Tensor, cover: float = BENEATH_COVER,
     """demoting_nms's `spare` from the boxes' shapes alone (xyxy `boxes`, those given to
     demoting_nms): a weaker box that holds at least `cover` of the kept box's area and
     is at least `larger` times as large is the object beneath it, demoted, not dropped."""
-    area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
+    area = box_area(boxes)
 
     def spare(kept: int, weaker: torch.Tensor, kept_score: float,
               weaker_scores: torch.Tensor) -> torch.Tensor:
-        top, under = boxes[kept], boxes[weaker]
-        wide = (torch.minimum(under[:, 2], top[2]) - torch.maximum(under[:, 0], top[0]))
-        tall = (torch.minimum(under[:, 3], top[3]) - torch.maximum(under[:, 1], top[1]))
-        inside = wide.clamp(min=0.0) * tall.clamp(min=0.0)
+        inside = aligned_intersection(boxes[weaker], boxes[kept])
         return (area[weaker] >= larger * area[kept]) & (inside >= cover * area[kept])
     return spare
